@@ -1,0 +1,3 @@
+from gem.cli import main
+
+raise SystemExit(main())

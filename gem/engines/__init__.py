@@ -1,0 +1,56 @@
+"""Engines: ``gem`` (the reference, in-process) and the DEM adapters ``yade``, ``liggghts``.
+
+``run(scene, engine, out_dir)`` is the one entry point: it validates nothing itself (the
+scene is already validated), runs the engine and writes the run directory through
+:func:`gem.rundir.write_run`.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import importlib
+import platform
+import sys
+from pathlib import Path
+
+from gem import __version__ as WORKBENCH_VERSION
+
+ENGINES = ("gem", "yade", "liggghts")
+
+
+def adapter(name: str):
+    if name not in ENGINES:
+        from gem.errors import BadInput
+
+        raise BadInput(f"unknown engine (choose {', '.join(ENGINES)})", key="--engine", value=name)
+    return importlib.import_module(f"gem.engines.{name}")
+
+
+def now_iso() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def base_meta(scene, engine: str, engine_version: str, settings: dict) -> dict:
+    """The part of meta.json every engine writes (SPEC §4)."""
+    return {
+        "engine": engine,
+        "engine_version": engine_version,
+        "workbench_version": WORKBENCH_VERSION,
+        "python": platform.python_version(),
+        "scene_name": scene.name,
+        "scene_file": str(scene.source),
+        "overrides": list(scene.overrides),
+        "scene": scene.resolved(),
+        "settings": settings,
+        "command_line": list(sys.argv),
+        "start_time": now_iso(),
+    }
+
+
+def run(scene, engine: str, out_dir, *, progress: bool | None = None) -> Path:
+    """Run ``scene`` on ``engine`` and write the run directory ``out_dir``; returns its path."""
+    mod = adapter(engine)
+    if engine == "gem":
+        return mod.run_to_dir(scene, Path(out_dir), progress=progress)
+    from gem.engines.dem import run_dem
+
+    return run_dem(scene, mod, Path(out_dir), progress=progress)

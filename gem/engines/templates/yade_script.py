@@ -1,0 +1,471 @@
+# -*- coding: utf-8 -*-
+# =============================================================================
+#  gem-workbench: standalone YADE script (quasi-static stage protocol)
+# =============================================================================
+# @@HEADER@@
+#  Run:     yade -n -x yade_script.py        (working directory = this folder)
+#  Reads:   the packing CSV beside it (columns id,x,y,z,radius,role)
+#  Writes:  raw/stages.csv, raw/contacts.csv, raw/positions.csv, raw/end.json
+#  Exit:    0 when the load path ended for a recorded reason (end.json:
+#           end_reason), 1 on a Python error, 3 on the script's own time limit.
+#
+#  Model (SPEC section 2, engine contract "Stage protocol"):
+#   * spheres, FrictMat / Ig2_Sphere_Sphere_ScGeom / Ip2_FrictMat_FrictMat_FrictPhys /
+#     Law2_ScGeom_FrictPhys_CundallStrack: linear springs, incremental shear
+#     force rotated with the contact frame, Coulomb cap, no tension, no rolling
+#     resistance.
+#   * constant kn, kt for every pair of radii: YADE sets
+#       kn = 2 Ea Ra Eb Rb / (Ea Ra + Eb Rb),  ks = kn * nu
+#     so each sphere gets its own material with young = KN / R_i and
+#     poisson = KT / KN; then kn = KN and ks = KT exactly, whatever the radii.
+#   * no gravity (there is no GravityEngine in O.engines).
+#   * boundary spheres: blockedDOFs 'xyzXYZ' (or 'xyz' if their rotation is
+#     free); they never feel forces but are moved by their velocity, which is set
+#     at every check so that they arrive exactly (drift-free: v = (x_target - x)
+#     / (check_interval * dt), recomputed from the actual position every time) at
+#         x_b = c + (I - E) (X_b - c),   E = diag(ex, ey, ez), compression > 0.
+#   * internal spheres free in 6 DOF, Cundall local damping (NewtonIntegrator).
+#   * contact detection: Bo1_Sphere_Aabb and Ig2 with factor 1 (a contact exists
+#     iff overlap > 0, the SPEC's criterion) and the collider's Verlet distance
+#     (default: half the smallest radius), so a pair that starts exactly
+#     touching is already a collider candidate and becomes a contact in the
+#     very step its overlap turns positive, with zero force at that moment.
+#   * timestep: dt = timestep_factor * dt_crit, with the critical step of the
+#     stiffest single contact between the two lightest free spheres:
+#         dt_crit = 2 / omega_max,  omega_max^2 = 2 * k_max / m_min,
+#         k_max = max(KN, 3.5 * KT)
+#     (3.5 KT: a tangential spring acting on a free sphere moves its contact
+#     point through translation AND rotation, 1/m + r^2/I = 3.5/m for a solid
+#     sphere; the factor 2 is the reduced mass of two free spheres).
+#   * density scaling (optional): every sphere gets the mass of the heaviest one
+#     (density_i = density * (R_max / R_i)^3, inertia 0.4 m R_i^2). Mass does
+#     not enter the quasi-static answer; equal masses give every sphere the same
+#     critical step. The densities used are written into raw/end.json.
+#   * stress (compression positive), boundary-force form
+#         sigma_ii = sum_b F_b,i (x_b - c)_i / V,   V = V0 (1-ex)(1-ey)(1-ez)
+#     F_b = total contact force on boundary sphere b (O.forces.f).
+#   * servo, after every chunk of check_interval steps:
+#         E_i += servo_gain * (T_i - sigma_i) / M
+#     (a compressive stress below target compresses more). M is a fixed
+#     modulus estimate (see servo_modulus below).
+#   * a stage is recorded when max_i |sigma_i - T_i| <= stress_tol * P0 AND
+#     unbalancedForce() <= unbalanced_tol at a check; then the next stage
+#     starts. A stage not reached within max_steps_per_stage ends the path
+#     (stage_not_reached); |E_i| > max_strain ends it (strain_runaway).
+#   * sliding flag is left to the harness (|Fs| >= (1 - eps) tan(phi) |Fn|);
+#     fn, ft and the full force vector are written at full precision.
+# =============================================================================
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+import traceback
+
+import yade.config
+
+YADE_VERSION = str(yade.config.version)
+
+# ==== BEGIN CONFIG (written by `gemwb export`; you may edit by hand) =========
+SCENE_NAME = "example"
+WORKBENCH_VERSION = "unknown"
+PACKING_FILE = "packing.csv"   # id,x,y,z,radius,role
+TARGETS_FILE = "targets.csv"   # stage,phase,target_sx,target_sy,target_sz (DRIVE=stress)
+                               # stage,phase,target_ex,target_ey,target_ez (DRIVE=strain)
+DRIVE = "stress"               # strain: targets are boundary strains, each ramped
+                               # linearly over RAMP_CHECKS checks, then relaxed
+RAMP_CHECKS = 20
+KN = 142.2                     # normal contact spring (force/length)
+KT = 99.54                     # tangential contact spring
+FRICTION_DEG = 25.0            # interparticle friction angle
+BOUNDARY_ROTATION = "fixed"    # fixed | free
+P0 = 5.0                       # isotropic consolidation target (tolerance scale)
+CENTRE = None                  # reference centre c (None: centroid of boundary)
+V0 = None                      # hull volume of the boundary centres (None: their bbox)
+END_OF_TABLE = "path_complete" # end_reason when every stage was reached
+SETTINGS = {
+    "damping": 0.8,            # NewtonIntegrator (Cundall local) damping
+    "timestep_factor": 0.2,    # dt = factor * dt_crit (formula above)
+    "unbalanced_tol": 1e-4,    # unbalancedForce() at a recorded stage
+    "stress_tol": 1e-4,        # max |sigma_i - T_i| / P0 at a recorded stage
+    "servo_gain": 0.5,         # fraction of the stress error corrected per check
+    "servo_modulus": 0.0,      # M; 0 = estimate from the initial contacts
+    "check_interval": 100,     # steps per chunk (servo + checks)
+    "max_steps_per_stage": 200000,
+    "max_strain": 0.2,         # |E_i| above this: strain_runaway
+    "density": 2.65,           # particle density (mass units are arbitrary)
+    "density_scaling": False,  # equal masses (see above)
+    "timeout_s": 3600.0,       # wall-clock limit (the script stops itself a bit earlier)
+    "progress_every": 50,      # print a line every N recorded stages (0: never)
+}
+# ==== END CONFIG ==============================================================
+
+HERE = os.path.dirname(os.path.abspath(sys.argv[0])) if sys.argv and sys.argv[0] else os.getcwd()
+RAW = os.path.join(HERE, "raw")
+T_START = time.time()
+
+
+def fmt(x):
+    """Full precision float text (round-trips exactly)."""
+    return "%.17g" % x
+
+
+def fail(msg):
+    raise RuntimeError(msg)
+
+
+# ---------------------------------------------------------------- packing ----
+def read_packing(path):
+    rows = []
+    with open(path, newline="") as fh:
+        rd = csv.DictReader(fh)
+        need = {"id", "x", "y", "z", "radius", "role"}
+        if rd.fieldnames is None or not need.issubset(rd.fieldnames):
+            fail("%s: columns must include %s, got %s" % (path, sorted(need), rd.fieldnames))
+        for r in rd:
+            rid = int(r["id"])
+            x, y, z, rad = (float(r[k]) for k in ("x", "y", "z", "radius"))
+            if not all(math.isfinite(v) for v in (x, y, z, rad)):
+                fail("%s: sphere %d has a non-finite coordinate or radius" % (path, rid))
+            if rad <= 0.0:
+                fail("%s: sphere %d has radius %r (must be > 0)" % (path, rid, rad))
+            if r["role"] not in ("boundary", "internal"):
+                fail("%s: sphere %d has role %r" % (path, rid, r["role"]))
+            rows.append((rid, (x, y, z), rad, r["role"] == "boundary"))
+    if not rows:
+        fail("%s: no spheres" % path)
+    return rows
+
+
+PACK = read_packing(os.path.join(HERE, PACKING_FILE))
+N = len(PACK)
+BOUNDARY = [p for p in PACK if p[3]]
+INTERNAL = [p for p in PACK if not p[3]]
+if not BOUNDARY:
+    fail("packing has no boundary spheres")
+
+if CENTRE is None:
+    CENTRE = tuple(sum(p[1][k] for p in BOUNDARY) / len(BOUNDARY) for k in range(3))
+if V0 is None:
+    V0 = 1.0
+    for k in range(3):
+        V0 *= max(p[1][k] for p in BOUNDARY) - min(p[1][k] for p in BOUNDARY)
+S = dict(SETTINGS)
+
+
+def read_targets(path):
+    cols = (["target_sx", "target_sy", "target_sz"] if DRIVE == "stress"
+            else ["target_ex", "target_ey", "target_ez"])
+    out = []
+    with open(path, newline="") as fh:
+        rd = csv.DictReader(fh)
+        if rd.fieldnames is None or not set(["stage", "phase"] + cols).issubset(rd.fieldnames):
+            fail("%s: columns must include stage,phase,%s" % (path, ",".join(cols)))
+        for r in rd:
+            out.append((int(r["stage"]), r["phase"]) + tuple(float(r[c]) for c in cols))
+    if not out:
+        fail("%s: no stages" % path)
+    return out
+
+
+STAGES = read_targets(os.path.join(HERE, TARGETS_FILE))
+# stop a little before an outside time limit of timeout_s so that end.json is written
+TIME_LIMIT = S["timeout_s"] - min(10.0, 0.1 * S["timeout_s"])
+
+# -------------------------------------------------------------- materials ----
+R_MAX = max(p[2] for p in PACK)
+RHO = {}
+TAN_PHI = math.tan(math.radians(FRICTION_DEG))
+ID_OF_BODY = {}          # YADE body id -> packing id
+BODY_OF_ID = {}
+for pid, pos, rad, is_b in PACK:
+    rho = S["density"] * ((R_MAX / rad) ** 3 if S["density_scaling"] else 1.0)
+    mat = O.materials.append(FrictMat(young=KN / rad, poisson=KT / KN,
+                                      frictionAngle=math.radians(FRICTION_DEG),
+                                      density=rho, label="m%d" % pid))
+    b = sphere(pos, rad, material=mat)
+    if is_b:
+        b.state.blockedDOFs = "xyzXYZ" if BOUNDARY_ROTATION == "fixed" else "xyz"
+    bid = O.bodies.append(b)
+    ID_OF_BODY[bid] = pid
+    BODY_OF_ID[pid] = bid
+    RHO[pid] = rho
+
+B_IDS = [BODY_OF_ID[p[0]] for p in BOUNDARY]
+B_REF = [p[1] for p in BOUNDARY]
+I_IDS = [BODY_OF_ID[p[0]] for p in INTERNAL]
+
+# ---------------------------------------------------------------- engines ----
+O.engines = [
+    ForceResetter(),
+    InsertionSortCollider([Bo1_Sphere_Aabb()]),
+    InteractionLoop(
+        [Ig2_Sphere_Sphere_ScGeom()],
+        [Ip2_FrictMat_FrictMat_FrictPhys()],
+        [Law2_ScGeom_FrictPhys_CundallStrack()],
+    ),
+    # between the contact forces and the integrator: positions and forces seen
+    # by check() belong to the same state
+    PyRunner(iterPeriod=int(S["check_interval"]), initRun=True, command="check()", label="checker"),
+    NewtonIntegrator(damping=S["damping"]),
+]
+
+# --------------------------------------------------------------- timestep ----
+free_masses = [O.bodies[i].state.mass for i in I_IDS] or [O.bodies[i].state.mass for i in B_IDS]
+M_MIN = min(free_masses)
+K_MAX = max(KN, 3.5 * KT)
+DT_CRIT = 2.0 / math.sqrt(2.0 * K_MAX / M_MIN)
+O.dt = S["timestep_factor"] * DT_CRIT
+
+
+# ------------------------------------------------- servo modulus estimate ----
+def modulus_estimate():
+    """Affine normal-spring modulus of the initially touching pairs:
+    M = max_i sum_c KN l_c^2 n_ci^4 / V0 (gap <= 1e-6 (r1+r2)); never below
+    KN / (2 R_MAX) / 10 so that a packing without initial contacts still moves."""
+    if S["servo_modulus"] > 0:
+        return float(S["servo_modulus"]), "setting"
+    cell = 2.0 * R_MAX * (1.0 + 1e-6)
+    grid = {}
+    for k, (pid, pos, rad, is_b) in enumerate(PACK):
+        key = tuple(int(math.floor(pos[j] / cell)) for j in range(3))
+        grid.setdefault(key, []).append(k)
+    acc = [0.0, 0.0, 0.0]
+    for k, (pid, pos, rad, is_b) in enumerate(PACK):
+        key = tuple(int(math.floor(pos[j] / cell)) for j in range(3))
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for dz in (-1, 0, 1):
+                    for m in grid.get((key[0] + dx, key[1] + dy, key[2] + dz), ()):
+                        if m <= k:
+                            continue
+                        q = PACK[m]
+                        l = [q[1][j] - pos[j] for j in range(3)]
+                        dist = math.sqrt(sum(v * v for v in l))
+                        if dist <= (rad + q[2]) * (1.0 + 1e-6) and dist > 0.0:
+                            for j in range(3):
+                                acc[j] += KN * dist * dist * (l[j] / dist) ** 4
+    est = max(acc) / V0
+    floor = KN / (2.0 * R_MAX) / 10.0
+    return max(est, floor), "affine estimate of initial contacts"
+
+
+M_SERVO, M_SOURCE = modulus_estimate()
+
+# ------------------------------------------------------------ output files ----
+os.makedirs(RAW, exist_ok=True)
+F_ST = open(os.path.join(RAW, "stages.csv"), "w")
+F_CO = open(os.path.join(RAW, "contacts.csv"), "w")
+F_PO = open(os.path.join(RAW, "positions.csv"), "w")
+F_ST.write("stage,phase,target_sx,target_sy,target_sz,ex,ey,ez,sx,sy,sz,steps,unbalanced,converged,wall_s\n")
+F_CO.write("stage,id1,id2,fx,fy,fz,nx,ny,nz,fn,ft,overlap\n")
+F_PO.write("stage,id,x,y,z\n")
+
+# ------------------------------------------------------------------ state ----
+E = [0.0, 0.0, 0.0]            # nominal boundary strain, compression positive
+E_START = [0.0, 0.0, 0.0]      # strain at the start of the stage (strain drive)
+STAGE_IX = 0                   # index into STAGES
+STAGE_ITER0 = 0                # O.iter at which the current stage started
+STAGE_CHECKS = 0
+N_RECORDED = 0
+END = {"end_reason": None, "end_detail": None}
+ERROR = []
+LAST = {}
+
+
+def boundary_target(k, e):
+    X = B_REF[k]
+    return tuple(CENTRE[j] + (1.0 - e[j]) * (X[j] - CENTRE[j]) for j in range(3))
+
+
+def measure():
+    vol = V0 * (1.0 - E[0]) * (1.0 - E[1]) * (1.0 - E[2])
+    s = [0.0, 0.0, 0.0]
+    for bid in B_IDS:
+        f = O.forces.f(bid)
+        x = O.bodies[bid].state.pos
+        for j in range(3):
+            s[j] += f[j] * (x[j] - CENTRE[j])
+    s = [v / vol for v in s]
+    if I_IDS:
+        unb = unbalancedForce()
+        if not math.isfinite(unb):        # no contact force yet (0/0)
+            unb = float("inf")
+    else:
+        unb = 0.0
+    return s, unb
+
+
+def set_boundary_velocities():
+    h = int(S["check_interval"]) * O.dt
+    for k, bid in enumerate(B_IDS):
+        st = O.bodies[bid].state
+        xt = boundary_target(k, E)
+        x = st.pos
+        st.vel = Vector3((xt[0] - x[0]) / h, (xt[1] - x[1]) / h, (xt[2] - x[2]) / h)
+        st.angVel = Vector3(0, 0, 0) if BOUNDARY_ROTATION == "fixed" else st.angVel
+
+
+def write_stage_row(row, s, unb, steps, converged):
+    st, phase, tx, ty, tz = row
+    unb_txt = fmt(unb) if math.isfinite(unb) else "1e300"
+    F_ST.write(",".join([str(st), phase, fmt(tx), fmt(ty), fmt(tz),
+                         fmt(E[0]), fmt(E[1]), fmt(E[2]), fmt(s[0]), fmt(s[1]), fmt(s[2]),
+                         str(steps), unb_txt, "1" if converged else "0",
+                         fmt(time.time() - T_START)]) + "\n")
+    F_ST.flush()
+
+
+def write_state(stage):
+    for i in O.interactions:
+        if not i.isReal:
+            continue
+        b1, b2 = O.bodies[i.id1], O.bodies[i.id2]
+        x1, x2 = b1.state.pos, b2.state.pos
+        l = x2 - x1
+        dist = l.norm()
+        overlap = b1.shape.radius + b2.shape.radius - dist
+        f = i.phys.normalForce + i.phys.shearForce      # by id1 on id2
+        n = i.geom.normal                                # from id1 to id2
+        fn = f.dot(n)
+        if not (fn > 0.0 or overlap > 0.0):
+            continue
+        ft = (f - fn * n).norm()
+        vals = (f[0], f[1], f[2], n[0], n[1], n[2], fn, ft, overlap)
+        if not all(math.isfinite(v) for v in vals):
+            fail("stage %d: non-finite contact %d-%d" % (stage, i.id1, i.id2))
+        F_CO.write("%d,%d,%d,%s\n" % (stage, ID_OF_BODY[i.id1], ID_OF_BODY[i.id2],
+                                      ",".join(fmt(v) for v in vals)))
+    for bid in sorted(ID_OF_BODY):
+        x = O.bodies[bid].state.pos
+        if not all(math.isfinite(v) for v in x):
+            fail("stage %d: non-finite position of sphere %d" % (stage, ID_OF_BODY[bid]))
+        F_PO.write("%d,%d,%s,%s,%s\n" % (stage, ID_OF_BODY[bid], fmt(x[0]), fmt(x[1]), fmt(x[2])))
+    F_CO.flush()
+    F_PO.flush()
+
+
+def end_path(reason, detail):
+    END["end_reason"] = reason
+    END["end_detail"] = detail
+    O.pause()
+
+
+def check():
+    try:
+        _check()
+    except Exception:
+        ERROR.append(traceback.format_exc())
+        O.pause()
+
+
+def _check():
+    global STAGE_IX, STAGE_ITER0, STAGE_CHECKS, N_RECORDED, E_START
+    if END["end_reason"] is not None or ERROR:
+        O.pause()
+        return
+    row = STAGES[STAGE_IX]
+    s, unb = measure()
+    if not all(math.isfinite(v) for v in s):
+        fail("stage %d: non-finite stress %r" % (row[0], s))
+    steps = O.iter - STAGE_ITER0
+    LAST.update(s=s, unb=unb, steps=steps)
+    if DRIVE == "stress":
+        T = row[2:5]
+        err = max(abs(s[j] - T[j]) for j in range(3))
+        ok = err <= S["stress_tol"] * P0 and unb <= S["unbalanced_tol"]
+    else:
+        T = None
+        ok = STAGE_CHECKS > RAMP_CHECKS and unb <= S["unbalanced_tol"]
+    if ok and steps > 0:
+        write_stage_row(row, s, unb, steps, True)
+        write_state(row[0])
+        N_RECORDED += 1
+        if S["progress_every"] and N_RECORDED % int(S["progress_every"]) == 0:
+            print("stage %d (%s) recorded: s=(%.5g, %.5g, %.5g) E=(%.4g, %.4g, %.4g) steps=%d wall=%.1fs"
+                  % (row[0], row[1], s[0], s[1], s[2], E[0], E[1], E[2], steps, time.time() - T_START))
+            sys.stdout.flush()
+        STAGE_IX += 1
+        STAGE_ITER0 = O.iter
+        STAGE_CHECKS = 0
+        E_START = list(E)
+        if STAGE_IX >= len(STAGES):
+            end_path(END_OF_TABLE, "all %d stages reached" % len(STAGES))
+            return
+        row = STAGES[STAGE_IX]
+        steps = 0
+    elif steps >= S["max_steps_per_stage"]:
+        write_stage_row(row, s, unb, steps, False)
+        terr = ("max |sigma - T| = %.3g" % max(abs(s[j] - row[2 + j]) for j in range(3))) if DRIVE == "stress" else ""
+        end_path("stage_not_reached", "stage %d: unbalanced %.3g, %s after %d steps"
+                 % (row[0], unb, terr, steps))
+        return
+    if time.time() - T_START > TIME_LIMIT:
+        write_stage_row(row, s, unb, steps, False)
+        end_path("timeout", "stage %d: wall time above %g s (timeout_s = %g s)" % (row[0], TIME_LIMIT, S["timeout_s"]))
+        return
+    # ---- servo / strain drive
+    STAGE_CHECKS += 1
+    if DRIVE == "stress":
+        T = row[2:5]
+        for j in range(3):
+            E[j] += S["servo_gain"] * (T[j] - s[j]) / M_SERVO
+    else:
+        frac = min(1.0, STAGE_CHECKS / float(RAMP_CHECKS))
+        for j in range(3):
+            E[j] = E_START[j] + frac * (row[2 + j] - E_START[j])
+    if max(abs(v) for v in E) > S["max_strain"]:
+        write_stage_row(row, s, unb, steps, False)
+        end_path("strain_runaway", "stage %d: |E| = %.3g above max_strain %g after %d steps"
+                 % (row[0], max(abs(v) for v in E), S["max_strain"], steps))
+        return
+    set_boundary_velocities()
+
+
+# -------------------------------------------------------------------- run ----
+print("gem-workbench %s / YADE %s: scene %s, %d spheres (%d boundary), dt = %.4g (dt_crit %.4g), M = %.5g, %d stages"
+      % (WORKBENCH_VERSION, YADE_VERSION, SCENE_NAME, N, len(BOUNDARY), O.dt, DT_CRIT, M_SERVO, len(STAGES)))
+sys.stdout.flush()
+O.run()
+O.wait()
+for fh in (F_ST, F_CO, F_PO):
+    fh.close()
+
+end = {
+    "end_reason": END["end_reason"] if not ERROR else "error",
+    "end_detail": END["end_detail"] if not ERROR else ERROR[0].strip().splitlines()[-1],
+    "scene": SCENE_NAME,
+    "workbench_version": WORKBENCH_VERSION,
+    "yade_version": YADE_VERSION,
+    "drive": DRIVE,
+    "settings": S,
+    "stages_planned": len(STAGES),
+    "stages_recorded": N_RECORDED,
+    "steps_total": O.iter,
+    "wall_s": time.time() - T_START,
+    "dt": O.dt,
+    "dt_crit": DT_CRIT,
+    "dt_formula": "dt = timestep_factor * 2/sqrt(2*max(kn, 3.5*kt)/m_min)",
+    "m_min": M_MIN,
+    "servo_modulus": M_SERVO,
+    "servo_modulus_source": M_SOURCE,
+    "centre": list(CENTRE),
+    "v0": V0,
+    "density_by_id": {str(k): v for k, v in sorted(RHO.items())},
+    "contact_detection": "aabbEnlargeFactor=1, interactionDetectionFactor=1, collider verletDist=%g"
+                         % O.engines[1].verletDist,
+}
+if ERROR:
+    end["traceback"] = ERROR[0]
+with open(os.path.join(RAW, "end.json"), "w") as fh:
+    json.dump(end, fh, indent=1)
+print("end: %s -- %s (%d stages, %d steps, %.2f s)" % (end["end_reason"], end["end_detail"], N_RECORDED, O.iter, end["wall_s"]))
+sys.stdout.flush()
+if ERROR:
+    sys.stderr.write(ERROR[0])
+    sys.exit(1)
+if END["end_reason"] == "timeout":
+    sys.exit(3)
+sys.exit(0)

@@ -1,0 +1,217 @@
+"""Packings: the regular fcc14 cell, the CSV format of SPEC §4, and its validation.
+
+A packing is positions, radii and roles (boundary particles are driven by the boundary
+strain; internal ones are free). Validation rejects what no engine can run (bad ids,
+radii, coincident centres, gross overlaps) and *reports* what the solvers must know
+about (rattlers: internal spheres too weakly held to be in equilibrium).
+"""
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from gem.errors import BadInput
+
+COLUMNS = ["id", "x", "y", "z", "radius", "role"]
+ROLES = ("boundary", "internal")
+# Largest overlap a packing may start with, relative to the smaller radius: generated
+# packings carry ~1e-5; anything near 1e-2 is a gross overlap, not a touching state.
+MAX_INITIAL_OVERLAP = 1e-3
+
+
+@dataclass
+class Packing:
+    pos: np.ndarray          # (N, 3)
+    radius: np.ndarray       # (N,)
+    boundary: np.ndarray     # (N,) bool
+    source: str = ""
+    rattlers: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+
+    @property
+    def n(self) -> int:
+        return len(self.radius)
+
+    @property
+    def ids(self) -> np.ndarray:
+        return np.arange(self.n)
+
+    @property
+    def internal(self) -> np.ndarray:
+        return ~self.boundary
+
+
+def contact_pairs(pos, radius, tol: float = 0.0):
+    """Pairs (i<j) with gap <= tol*(ri+rj), and their overlaps ri+rj-|xj-xi| (sorted pairs)."""
+    pos = np.asarray(pos, float)
+    radius = np.asarray(radius, float)
+    if len(radius) < 2:
+        return np.zeros((0, 2), dtype=int), np.zeros(0)
+    tree = cKDTree(pos)
+    pairs = tree.query_pairs(2.0 * radius.max() * (1.0 + tol), output_type="ndarray")
+    if len(pairs) == 0:
+        return np.zeros((0, 2), dtype=int), np.zeros(0)
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    rsum = radius[pairs[:, 0]] + radius[pairs[:, 1]]
+    dist = np.linalg.norm(pos[pairs[:, 1]] - pos[pairs[:, 0]], axis=1)
+    overlap = rsum - dist
+    keep = overlap >= -tol * rsum
+    return pairs[keep], overlap[keep]
+
+
+def find_rattlers(pos, radius, boundary, tol: float = 1e-9) -> np.ndarray:
+    """Internal spheres that cannot be held: fewer than 4 contacts, or all contact normals
+    within one open hemisphere (then no set of compressive forces balances).
+
+    Four is the least number of frictional point contacts that can hold a sphere in 3-D
+    against an arbitrary load; with fewer, the stiffness has zero-energy modes.
+    """
+    pos = np.asarray(pos, float)
+    pairs, _ = contact_pairs(pos, radius, tol)
+    out = []
+    for i in np.flatnonzero(~np.asarray(boundary)):
+        nbr = np.concatenate([pairs[pairs[:, 0] == i, 1], pairs[pairs[:, 1] == i, 0]])
+        if len(nbr) < 4:
+            out.append(i)
+            continue
+        normals = pos[nbr] - pos[i]
+        normals /= np.linalg.norm(normals, axis=1)[:, None]
+        if _in_open_hemisphere(normals):
+            out.append(i)
+    return np.array(out, dtype=int)
+
+
+def _in_open_hemisphere(normals: np.ndarray) -> bool:
+    """True if some direction u has u·n > 0 for every normal (an LP feasibility test)."""
+    from scipy.optimize import linprog
+
+    # maximise t subject to n_k·u >= t, -1 <= u <= 1: the normals fit in an open
+    # hemisphere exactly when the optimum t is positive.
+    m = len(normals)
+    c = np.zeros(4)
+    c[3] = -1.0
+    a_ub = np.hstack([-normals, np.ones((m, 1))])
+    res = linprog(c, A_ub=a_ub, b_ub=np.zeros(m), bounds=[(-1, 1)] * 3 + [(None, 1)], method="highs")
+    return bool(res.status == 0 and -res.fun > 1e-9)
+
+
+def fcc14(diameter: float = 0.02) -> Packing:
+    """SPEC §3.1: 8 corner (boundary) spheres of a cube of edge d·√2, 6 face-centre (internal).
+
+    Centred on the origin; ids 0-7 corners (x fastest), 8-13 faces -x,+x,-y,+y,-z,+z.
+    Every corner–face and adjacent face–face distance is exactly d in real arithmetic.
+    """
+    if not (diameter > 0 and math.isfinite(diameter)):
+        raise BadInput("diameter must be a positive number", key="diameter", value=diameter)
+    h = diameter / math.sqrt(2.0)  # half the cube edge
+    corners = [(sx * h, sy * h, sz * h) for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)]
+    faces = [(-h, 0, 0), (h, 0, 0), (0, -h, 0), (0, h, 0), (0, 0, -h), (0, 0, h)]
+    pos = np.array(corners + faces, dtype=float)
+    radius = np.full(14, diameter / 2.0)
+    boundary = np.array([True] * 8 + [False] * 6)
+    return Packing(pos=pos, radius=radius, boundary=boundary, source="fcc14")
+
+
+def to_csv_text(p: Packing) -> str:
+    buf = io.StringIO()
+    buf.write(",".join(COLUMNS) + "\n")
+    for i in range(p.n):
+        x, y, z = (float(v) for v in p.pos[i])
+        role = "boundary" if p.boundary[i] else "internal"
+        buf.write(f"{i},{x!r},{y!r},{z!r},{float(p.radius[i])!r},{role}\n")
+    return buf.getvalue()
+
+
+def write_packing(p: Packing, path) -> None:
+    """Write atomically (temp file then rename) in the SPEC §4 CSV format, repr-exact floats."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(to_csv_text(p))
+    tmp.replace(path)
+
+
+def read_packing(path, *, touch_tol: float = 1e-9) -> Packing:
+    """Read and validate a packing CSV; raises BadInput naming the file, row and value."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput("packing file does not exist", file=path)
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    if not lines or [c.strip() for c in lines[0].split(",")] != COLUMNS:
+        raise BadInput(f"header must be {','.join(COLUMNS)}", file=path, key="header", value=lines[0] if lines else "")
+    ids, pos, rad, bnd = [], [], [], []
+    for lineno, line in enumerate(lines[1:], start=2):
+        cells = [c.strip() for c in line.split(",")]
+        if len(cells) != 6:
+            raise BadInput("expected 6 columns", file=path, key=f"line {lineno}", value=line)
+        try:
+            i = int(cells[0])
+            x, y, z, r = (float(c) for c in cells[1:5])
+        except ValueError:
+            raise BadInput("id must be an integer and x,y,z,radius numbers", file=path, key=f"line {lineno}", value=line) from None
+        if not all(math.isfinite(v) for v in (x, y, z, r)):
+            raise BadInput("non-finite value", file=path, key=f"line {lineno}", value=line)
+        if not r > 0:
+            raise BadInput("radius must be > 0", file=path, key=f"radius of id {i}", value=r)
+        if cells[5] not in ROLES:
+            raise BadInput("role must be boundary or internal", file=path, key=f"role of id {i}", value=cells[5])
+        ids.append(i)
+        pos.append((x, y, z))
+        rad.append(r)
+        bnd.append(cells[5] == "boundary")
+    if ids != list(range(len(ids))):
+        raise BadInput("ids must be 0..N-1 in order", file=path, key="id", value=ids[:5])
+    p = Packing(pos=np.array(pos, float).reshape(-1, 3), radius=np.array(rad), boundary=np.array(bnd, bool), source=str(path))
+    validate(p, path, touch_tol=touch_tol)
+    return p
+
+
+def validate(p: Packing, file=None, *, touch_tol: float = 1e-9) -> None:
+    """Reject unusable packings; fill ``p.rattlers`` with what the solvers must know."""
+    if p.boundary.sum() < 4:
+        raise BadInput("need at least 4 boundary particles (their hull defines the volume)", file=file, key="role", value=int(p.boundary.sum()))
+    if p.internal.sum() < 1:
+        raise BadInput("need at least 1 internal particle", file=file, key="role", value=0)
+    tree = cKDTree(p.pos)
+    close = tree.query_pairs(1e-12 * float(p.radius.max()), output_type="ndarray")
+    if len(close):
+        i, j = close[0]
+        raise BadInput("coincident centres", file=file, key=f"ids {i} and {j}", value=p.pos[i].tolist())
+    pairs, overlap = contact_pairs(p.pos, p.radius, touch_tol)
+    if len(pairs):
+        rel = overlap / np.minimum(p.radius[pairs[:, 0]], p.radius[pairs[:, 1]])
+        k = int(np.argmax(rel))
+        if rel[k] > MAX_INITIAL_OVERLAP:
+            i, j = pairs[k]
+            raise BadInput(f"overlap {rel[k]:.3g} of the smaller radius exceeds {MAX_INITIAL_OVERLAP:g} (not a touching state)",
+                           file=file, key=f"ids {i} and {j}", value=float(overlap[k]))
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        ConvexHull(p.pos[p.boundary])
+    except QhullError:
+        raise BadInput("boundary particles are flat: their convex hull has no volume", file=file, key="role", value="boundary") from None
+    p.rattlers = find_rattlers(p.pos, p.radius, p.boundary, touch_tol)
+
+
+def summary(p: Packing, touch_tol: float = 1e-9) -> dict:
+    """Numbers a user wants to see about a packing (also printed by ``gemwb pack``)."""
+    from scipy.spatial import ConvexHull
+
+    pairs, overlap = contact_pairs(p.pos, p.radius, touch_tol)
+    deg = np.bincount(pairs.ravel(), minlength=p.n) if len(pairs) else np.zeros(p.n, int)
+    hull = ConvexHull(p.pos[p.boundary]).volume
+    return {
+        "n": p.n,
+        "n_boundary": int(p.boundary.sum()),
+        "n_internal": int(p.internal.sum()),
+        "n_contacts": int(len(pairs)),
+        "coordination_internal": float(deg[p.internal].mean()),
+        "coordination_all": float(2 * len(pairs) / p.n),
+        "max_overlap_over_r": float((np.maximum(overlap, 0) / np.minimum(p.radius[pairs[:, 0]], p.radius[pairs[:, 1]])).max()) if len(pairs) else 0.0,
+        "hull_volume_boundary_centres": float(hull),
+        "rattlers": [int(i) for i in p.rattlers],
+    }

@@ -1,0 +1,274 @@
+"""Scene files (TOML): load, apply ``--set`` overrides, validate, fill defaults.
+
+A scene is the complete description of one test: packing, contact law, boundary rule,
+load path and per-engine settings. Every key has a declared type, a check and either a
+default or the mark REQUIRED; unknown keys are errors, so a typo never silently falls
+back to a default. ``Scene.resolved()`` is what every run writes into ``meta.json``.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from gem.errors import BadInput
+
+REQUIRED = object()
+
+
+@dataclass(frozen=True)
+class Key:
+    default: Any
+    type: type
+    check: Callable[[Any], str | None] | None = None
+    doc: str = ""
+
+
+def positive(v):
+    return None if v > 0 else "must be > 0"
+
+
+def nonnegative(v):
+    return None if v >= 0 else "must be >= 0"
+
+
+def in_range(lo, hi, *, lo_open=False, hi_open=False):
+    def check(v):
+        ok_lo = v > lo if lo_open else v >= lo
+        ok_hi = v < hi if hi_open else v <= hi
+        if ok_lo and ok_hi:
+            return None
+        return f"must be in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+
+    return check
+
+
+def one_of(*choices):
+    def check(v):
+        return None if v in choices else f"must be one of {', '.join(choices)}"
+
+    return check
+
+
+# DEM settings shared by both engines' stage protocol (docs/engine-contract.md); each
+# engine's table starts from these and adds its own.
+def _dem_common(damping_default: float) -> dict:
+    return {
+        "damping": Key(damping_default, float, in_range(0.0, 1.0, hi_open=True), "numerical damping (engine-specific meaning)"),
+        "timestep_factor": Key(0.2, float, in_range(0.0, 1.0, lo_open=True), "dt as a fraction of the critical step of the stiffest contact"),
+        "unbalanced_tol": Key(1e-4, float, positive, "unbalanced-force ratio below which a stage counts as in equilibrium"),
+        "stress_tol": Key(1e-4, float, positive, "max |sigma_i - target_i| / p0 for a stage to count as reached"),
+        "servo_gain": Key(0.5, float, in_range(0.0, 2.0, lo_open=True), "fraction of the estimated strain correction applied per check"),
+        "check_interval": Key(100, int, positive, "steps between servo updates / checks"),
+        "max_steps_per_stage": Key(200000, int, positive, "step budget of one stage before the path ends"),
+        "max_strain": Key(0.2, float, positive, "|eps_i| beyond which the path ends as a strain runaway"),
+        "density": Key(2.65, float, positive, "particle density (mass does not enter a quasi-static answer)"),
+        "density_scaling": Key(False, bool, None, "scale masses so every sphere has the same critical step"),
+        "timeout_s": Key(3600.0, float, positive, "wall-clock limit of the engine subprocess"),
+    }
+
+
+SCHEMA: dict[str, Any] = {
+    "name": Key(REQUIRED, str),
+    "description": Key("", str),
+    "packing": {
+        "file": Key(REQUIRED, str, None, "packing CSV, relative to the scene file"),
+        "diameter_note": Key("", str, None, "how the diameter was read from the paper"),
+    },
+    "contact": {
+        "kn": Key(REQUIRED, float, positive, "normal spring (force/length)"),
+        "kt": Key(REQUIRED, float, nonnegative, "tangential spring (force/length)"),
+        "friction_deg": Key(REQUIRED, float, in_range(0.0, 90.0, hi_open=True), "interparticle friction angle"),
+    },
+    "boundary": {
+        "rotation": Key("fixed", str, one_of("fixed", "free"), "boundary particles' rotations"),
+    },
+    "loading": {
+        "p0": Key(REQUIRED, float, positive, "isotropic consolidation target"),
+        "iso_increment": Key(REQUIRED, float, positive, "stage size while consolidating"),
+        "path": Key(REQUIRED, str, one_of("isotropic", "constant_p", "triaxial")),
+        "mu_sigma": Key(-1.0, float, in_range(-1.0, 1.0), "constant_p only"),
+        "increment": Key(REQUIRED, float, positive, "delta sigma_z per shear stage"),
+        "max_stages": Key(2000, int, positive, "limit on the number of shear stages"),
+    },
+    "gem": {
+        "tolerance": Key(1e-10, float, in_range(0.0, 1e-2, lo_open=True), "Newton: relative residual (force/mean contact force, stress/p0)"),
+        "max_iterations": Key(40, int, positive, "Newton iterations per (sub)stage"),
+        "max_halvings": Key(6, int, nonnegative, "sub-stepping: how often a failing stage is halved"),
+        "geometry": Key("updated", str, one_of("updated", "small"), "updated geometry or small-displacement analysis"),
+        "touch_tol": Key(1e-9, float, nonnegative, "pairs closer than (1 + touch_tol)(r1 + r2) count as touching"),
+        "max_strain_increment": Key(0.01, float, positive, "a stage whose strain jump exceeds this is a loss of stability"),
+        "rattlers": Key("exclude", str, one_of("exclude"), "internal spheres that cannot be held are taken out of the solve"),
+        "timeout_s": Key(1800.0, float, positive, "wall-clock limit of a run"),
+    },
+    "yade": _dem_common(0.8),
+    "liggghts": _dem_common(0.0),
+}
+
+_SECTIONS = [k for k, v in SCHEMA.items() if isinstance(v, dict)]
+
+
+@dataclass
+class Scene:
+    """A validated scene: ``data`` holds every key, defaults filled in."""
+
+    name: str
+    source: Path
+    data: dict
+    overrides: list[str] = field(default_factory=list)
+
+    @property
+    def packing_path(self) -> Path:
+        return (self.source.parent / self.data["packing"]["file"]).resolve()
+
+    def section(self, name: str) -> dict:
+        return self.data[name]
+
+    def resolved(self) -> dict:
+        out = copy.deepcopy(self.data)
+        out["packing"]["resolved_path"] = str(self.packing_path)
+        return out
+
+    def with_overrides(self, overrides) -> "Scene":
+        """A new scene with more ``KEY=VALUE`` overrides applied (validated again)."""
+        return scene_from_dict(copy.deepcopy(self.data), self.source, list(self.overrides) + list(overrides))
+
+
+def _type_name(t) -> str:
+    return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}[t]
+
+
+def _coerce(value, key: Key, file, dotted):
+    t = key.type
+    if t is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        value = float(value)
+        if not math.isfinite(value):
+            raise BadInput("must be finite", file=file, key=dotted, value=value)
+    elif not (isinstance(value, t) and not (t is int and isinstance(value, bool))):
+        raise BadInput(f"must be {_type_name(t)}", file=file, key=dotted, value=value)
+    if key.check is not None:
+        msg = key.check(value)
+        if msg:
+            raise BadInput(msg, file=file, key=dotted, value=value)
+    return value
+
+
+def _parse_override_value(text: str, key: Key, file, dotted):
+    t = key.type
+    try:
+        if t is bool:
+            if text.lower() not in ("true", "false"):
+                raise ValueError
+            return text.lower() == "true"
+        if t is int:
+            return int(text)
+        if t is float:
+            return float(text)
+        return text
+    except ValueError:
+        raise BadInput(f"--set value must be {_type_name(t)}", file=file, key=dotted, value=text) from None
+
+
+def _lookup(dotted: str, file):
+    parts = dotted.split(".")
+    node = SCHEMA
+    for part in parts:
+        if not isinstance(node, dict) or part not in node:
+            raise BadInput("unknown key", file=file, key=dotted, value=None)
+        node = node[part]
+    if not isinstance(node, Key):
+        raise BadInput("is a table, not a key", file=file, key=dotted, value=None)
+    return node
+
+
+def apply_override(data: dict, item: str, file) -> None:
+    if "=" not in item:
+        raise BadInput("--set needs KEY=VALUE", file=file, key=item, value=None)
+    dotted, text = item.split("=", 1)
+    dotted = dotted.strip()
+    key = _lookup(dotted, file)
+    value = _parse_override_value(text.strip(), key, file, dotted)
+    node = data
+    *heads, last = dotted.split(".")
+    for h in heads:
+        node = node.setdefault(h, {})
+        if not isinstance(node, dict):
+            raise BadInput("is not a table", file=file, key=h, value=node)
+    node[last] = value
+
+
+def _validate(data: dict, schema: dict, file, prefix="") -> dict:
+    for k in data:
+        if k not in schema:
+            raise BadInput("unknown key", file=file, key=prefix + k, value=data[k])
+    out = {}
+    for k, spec in schema.items():
+        dotted = prefix + k
+        if isinstance(spec, dict):
+            sub = data.get(k, {})
+            if not isinstance(sub, dict):
+                raise BadInput("must be a table", file=file, key=dotted, value=sub)
+            out[k] = _validate(sub, spec, file, dotted + ".")
+        elif k in data:
+            out[k] = _coerce(data[k], spec, file, dotted)
+        elif spec.default is REQUIRED:
+            raise BadInput("missing required key", file=file, key=dotted, value=None)
+        else:
+            out[k] = spec.default
+    return out
+
+
+def _cross_checks(d: dict, file) -> None:
+    load = d["loading"]
+    if load["p0"] / load["iso_increment"] > 100000:
+        raise BadInput("more than 100000 consolidation stages: increase loading.iso_increment",
+                       file=file, key="loading.p0", value=load["p0"])
+    if load["path"] == "constant_p" and load["increment"] >= 3 * load["p0"]:
+        raise BadInput("the first shear stage would already need a tensile stress",
+                       file=file, key="loading.increment", value=load["increment"])
+
+
+def scene_from_dict(raw: dict, source: Path, overrides=()) -> Scene:
+    data = copy.deepcopy(raw)
+    for item in overrides:
+        apply_override(data, item, source)
+    resolved = _validate(data, SCHEMA, source)
+    _cross_checks(resolved, source)
+    scene = Scene(name=resolved["name"], source=Path(source).resolve(), data=resolved, overrides=list(overrides))
+    if not scene.packing_path.is_file():
+        raise BadInput("packing file does not exist", file=source, key="packing.file", value=resolved["packing"]["file"])
+    return scene
+
+
+def load_scene(path, overrides=()) -> Scene:
+    """Read, override, validate. Raises :class:`BadInput` naming file, key and value."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput("scene file does not exist", file=path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise BadInput(f"not valid TOML ({exc})", file=path) from None
+    return scene_from_dict(raw, path, overrides)
+
+
+def to_toml(data: dict) -> str:
+    """Serialise a resolved scene back to TOML (flat tables, our value types only)."""
+    def fmt(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, float):
+            return repr(v)
+        if isinstance(v, int):
+            return str(v)
+        return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+    lines = [f"{k} = {fmt(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for k, v in data.items():
+        if isinstance(v, dict):
+            lines.append(f"\n[{k}]")
+            lines += [f"{kk} = {fmt(vv)}" for kk, vv in v.items() if not isinstance(vv, dict)]
+    return "\n".join(lines) + "\n"
