@@ -29,7 +29,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.sparse as sp
 from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
 
 # --- generation constants (why these values: see comments) ----------------------------
@@ -38,13 +37,18 @@ _GEN_STRAIN = 1e-3       # mean overlap / mean diameter at the jammed state: sti
                          # the network is that of rigid grains, soft enough for a fast DEM
 _KT_OVER_KN = 0.7        # as in the paper's random test (kt/kn = 700/1000)
 _DT = 0.15               # time step in units of sqrt(m/kn); critical is ~0.3 at Z ~ 12
+_INTEGRATOR = "cundall"
+_DT_MAX = 0.25
 _DAMPING = 0.7           # Cundall local damping: the usual quasi-static choice
 _MAX_STRAIN_STEP = 1e-4  # largest cell strain per step: collisions then penetrate < _GEN_STRAIN
-_SERVO_GAIN = 0.005      # fraction of the overlap scale the servo corrects per step
-_DEADBAND = 0.05        # |ln(p/p_target)| within which the servo rests
+_SERVO_GAIN = 0.02       # fraction of the overlap scale the servo corrects per step
+_DEADBAND = 0.3         # |ln(p/p_target)| within which the servo rests
 _UNBALANCED_TOL = 1e-4   # mean |net force| / mean contact force for "static"
 _SKIN = 0.05             # Verlet skin, in units of the mean radius
 _MAX_STEPS = 60000       # hard cap per phase (never a hang)
+_OVERLAP_FLOOR = 0.1     # least contact overlap, as a fraction of the mean target overlap
+_REPAIR_ROUNDS = 8       # rattler repair passes (each: grow the loose ones, re-equilibrate)
+_REPAIR_MIN_GROWTH = 0.02  # least relative growth per pass, so a pass always makes progress
 
 SHELL_CORE_RULE = ("internal = the n_internal spheres whose centres are nearest (Euclidean) "
                    "to the centroid of all centres, ties broken by smaller id; the rest boundary")
@@ -162,132 +166,233 @@ def _rsa(rng, radius, half):
     return pos
 
 
-def _cross(a, b):
-    # np.cross has a large fixed cost on small arrays; this is the hot path.
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
-
-
 class _Dem:
-    """Minimal frictional soft-sphere DEM in a shrinking/expanding cube (kn = 1, m = 1)."""
+    """Minimal frictional soft-sphere DEM in a cube with servo-controlled size.
+
+    Units: kn = 1, unit masses (mass scaling: a static state does not depend on the
+    masses, equal ones allow the largest stable step). Arrays are stored as (3, n) /
+    (3, m) so that every vector operation works on contiguous rows: with ~500 pairs the
+    cost is the number of numpy calls, not the arithmetic.
+    """
 
     def __init__(self, pos, radius, half, mu):
-        self.x = pos.copy()
-        self.r = radius
+        self.x = np.ascontiguousarray(pos.T)
         self.n = len(radius)
         self.h = half
         self.mu = mu
         self.kt = _KT_OVER_KN
         self.v = np.zeros_like(self.x)
         self.w = np.zeros_like(self.x)
-        self.inertia = (0.4 * radius ** 2)[:, None]  # solid sphere, unit mass
-        self.skin = _SKIN * radius.mean()
         self.keys = np.zeros(0, np.int64)
-        self.ft = np.zeros((0, 3))
+        self.ft = np.zeros((3, 0))
         self.steps = 0
+        self.dt, self.fire_a, self.fire_pos = _DT, 0.1, 0
+        self.set_radius(radius)
+
+    def set_radius(self, radius):
+        self.r = np.array(radius, float)
+        self.inv_inertia = 1.0 / (0.4 * self.r ** 2)  # solid sphere, unit mass
+        self.skin = _SKIN * self.r.mean()
         self._rebuild()
 
     def _rebuild(self):
-        """Verlet list of pairs within ri+rj+skin; carries the tangential springs over."""
-        tree = cKDTree(self.x)
-        pairs = tree.query_pairs(2 * self.r.max() + self.skin, output_type="ndarray")
+        """Verlet list of pairs closer than ri+rj+skin; carries the tangential springs over."""
+        x = self.x.T
+        pairs = cKDTree(x).query_pairs(2 * self.r.max() + self.skin, output_type="ndarray")
         pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
-        gap = np.linalg.norm(self.x[pairs[:, 1]] - self.x[pairs[:, 0]], axis=1) - self.r[pairs[:, 0]] - self.r[pairs[:, 1]]
+        gap = np.linalg.norm(x[pairs[:, 1]] - x[pairs[:, 0]], axis=1) - self.r[pairs[:, 0]] - self.r[pairs[:, 1]]
         pairs = pairs[gap < self.skin]
         keys = pairs[:, 0].astype(np.int64) * self.n + pairs[:, 1]
-        ft = np.zeros((len(pairs), 3))
+        ft = np.zeros((3, len(pairs)))
         if len(self.keys) and len(keys):
             k = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
             hit = self.keys[k] == keys
-            ft[hit] = self.ft[k[hit]]
+            ft[:, hit] = self.ft[:, k[hit]]
         self.I, self.J, self.keys, self.ft = pairs[:, 0], pairs[:, 1], keys, ft
-        m = len(pairs)
-        cols = np.concatenate([np.arange(m), np.arange(m)])
-        rows = np.concatenate([self.I, self.J])
-        # F_i = sum_c (+f_c) for the first sphere, (-f_c) for the second: one sparse product
-        self.A = sp.csr_matrix((np.concatenate([np.ones(m), -np.ones(m)]), (rows, cols)), shape=(self.n, m))
-        # torque on both spheres is r_k (n × ft) (see step): weights are the radii
-        self.B = sp.csr_matrix((np.concatenate([self.r[self.I], self.r[self.J]]), (rows, cols)), shape=(self.n, m))
-        self.rsum = self.r[self.I] + self.r[self.J]
+        # F_i = +f_c on the first sphere of pair c, -f_c on the second, for the three
+        # components at once: one bincount over the flattened (3, n) result
+        both = np.concatenate([self.I, self.J])
+        self.scatter = np.concatenate([a * self.n + both for a in range(3)])
+        self.rI, self.rJ = self.r[self.I], self.r[self.J]
+        self.rsum = self.rI + self.rJ
         self.x_ref = self.x.copy()
+        self.h_ref = self.h
 
-    def forces(self):
-        """Contact and wall forces/torques for the current state; updates tangential springs."""
-        x, r = self.x, self.r
-        dx = x[self.J] - x[self.I]
-        dist = np.sqrt(np.einsum("ij,ij->i", dx, dx))
+    def _list_stale(self):
+        """True when a pair outside the Verlet list might have come into contact.
+
+        The affine part of the motion (cell strain s) changes a pair distance by at most
+        |1 - s| times the distance, so only the non-affine displacement u has to be
+        tracked: rebuild when 2 max|u| + |1 - s| (2 r_max + skin) reaches the skin.
+        Tracking total displacement instead would rebuild every few steps while the
+        cell shrinks fast.
+        """
+        s = self.h / self.h_ref
+        u = np.max(np.abs(self.x - s * self.x_ref)) * math.sqrt(3.0)
+        return 2.0 * u + abs(1.0 - s) * (2.0 * self.r.max() + self.skin) >= self.skin
+
+    def forces(self, update=True):
+        """Net forces and torques (3, n); updates the tangential springs unless update=False."""
+        x, I, J = self.x, self.I, self.J
+        dx = x.take(J, axis=1) - x.take(I, axis=1)
+        dist = np.sqrt((dx * dx).sum(axis=0))
         ov = self.rsum - dist
         c = ov > 0
-        nrm = dx / dist[:, None]  # from I to J
+        nrm = dx / dist  # unit normal from I to J
         fn = np.where(c, ov, 0.0)  # kn = 1
-        # relative velocity of J's contact point w.r.t. I's: vj - vi - (ri wi + rj wj) × n
-        wr = self.w[self.I] * r[self.I, None] + self.w[self.J] * r[self.J, None]
-        vrel = self.v[self.J] - self.v[self.I] - _cross(wr, nrm)
-        vt = vrel - np.einsum("ij,ij->i", vrel, nrm)[:, None] * nrm
-        # keep the old tangential force in the new tangent plane, same magnitude
-        ft = self.ft
-        mag0 = np.sqrt(np.einsum("ij,ij->i", ft, ft))
-        ft = ft - np.einsum("ij,ij->i", ft, nrm)[:, None] * nrm
-        mag1 = np.sqrt(np.einsum("ij,ij->i", ft, ft))
-        ft *= np.where(mag1 > 0, mag0 / np.where(mag1 > 0, mag1, 1.0), 0.0)[:, None]
-        # ft is the tangential force on I: I is dragged along by J's relative motion
-        ft = ft + (self.kt * _DT) * vt
+        # relative velocity of J's contact point with respect to I's:
+        #   vj - vi - (ri wi + rj wj) × n
+        wr = self.w.take(I, axis=1) * self.rI + self.w.take(J, axis=1) * self.rJ
+        vrel = self.v.take(J, axis=1) - self.v.take(I, axis=1) - _cross(wr, nrm)
+        # ft is the tangential force on I (I is dragged along by J's relative motion);
+        # projecting the old one onto the new tangent plane follows the rotating contact
+        # (the |ft| lost per step is second order in the rotation: irrelevant here)
+        ft = self.ft + (self.kt * self.dt) * vrel
+        ft -= (ft * nrm).sum(axis=0) * nrm
         cap = self.mu * fn
-        mag = np.sqrt(np.einsum("ij,ij->i", ft, ft))
-        ft *= np.where(mag > cap, cap / np.where(mag > 0, mag, 1.0), 1.0)[:, None]
-        ft[~c] = 0.0
-        self.ft = ft
-        f_on_i = ft - fn[:, None] * nrm
-        F = self.A @ f_on_i
-        T = self.B @ _cross(nrm, ft)  # (ri n) × ft on I;  (-rj n) × (-ft) on J
+        mag = np.sqrt((ft * ft).sum(axis=0))
+        ft *= np.where(mag > cap, cap / np.where(mag > 0, mag, 1.0), 1.0)  # Coulomb (0 if open)
+        if update:
+            self.ft = ft
+        f = ft - fn * nrm  # force on I
+        F = np.bincount(self.scatter, np.concatenate([f, -f], axis=1).ravel(), 3 * self.n).reshape(3, -1)
+        t = _cross(nrm, ft)  # torque (ri n) × ft on I and (-rj n) × (-ft) on J
+        T = np.bincount(self.scatter, np.concatenate([t * self.rI, t * self.rJ], axis=1).ravel(), 3 * self.n).reshape(3, -1)
         # frictionless walls at ±h on every axis
-        lo = np.maximum(r[:, None] - (x + self.h), 0.0)
-        hi = np.maximum(r[:, None] - (self.h - x), 0.0)
+        r = self.r
+        lo = np.maximum(r - (x + self.h), 0.0)
+        hi = np.maximum(r - (self.h - x), 0.0)
         F += lo - hi
         wall_force = lo.sum() + hi.sum()
-        p_wall = wall_force / (6.0 * (2.0 * self.h) ** 2)
+        p_wall = wall_force / (24.0 * self.h * self.h)  # 6 walls of area (2h)^2
         return F, T, fn, c, p_wall, wall_force
 
-    def run(self, p_target, strain_scale, max_steps=_MAX_STEPS, tol=_UNBALANCED_TOL, min_steps=200):
+    def _fire_step(self, F, T):
+        """FIRE (Bitzek et al. 2006): steer the velocity along the force, stop on uphill."""
+        dt = self.dt
+        self.v += F * dt
+        self.w += T * (self.inv_inertia * dt)
+        power = float((F * self.v).sum() + (T * self.w).sum())
+        if power > 0:
+            vn = math.sqrt(float((self.v * self.v).sum() + (self.w * self.w).sum()))
+            fnorm = math.sqrt(float((F * F).sum() + (T * T).sum()))
+            if fnorm > 0:
+                a = self.fire_a
+                self.v = (1 - a) * self.v + (a * vn / fnorm) * F
+                self.w = (1 - a) * self.w + (a * vn / fnorm) * T
+            self.fire_pos += 1
+            if self.fire_pos > 5:
+                self.dt = min(dt * 1.1, _DT_MAX)
+                self.fire_a *= 0.99
+        else:
+            self.v[:] = 0.0
+            self.w[:] = 0.0
+            self.dt = dt * 0.5
+            self.fire_a = 0.1
+            self.fire_pos = 0
+        self.x += self.v * self.dt
+
+    def run(self, p_target, strain_scale, tol, max_steps=_MAX_STEPS, min_steps=200):
         """Servo the cell to wall pressure ``p_target`` and relax until static.
 
         Per step the cell strain is gain * overlap scale * ln(p_target/p), capped: the
         log makes compression and deflation symmetric, and the overlap scale
         (strain_scale * max(1, p/p_target), proportional to the current mean overlap)
-        makes the correction a fixed fraction of the overlaps whatever their size.
+        makes each correction a fixed fraction of the overlaps, whatever their size. A
+        dead band stops the servo near the target so the assembly can settle.
+        Static: mean |net force| < tol * mean contact force. Returns True if reached.
         """
-        history = []
         for k in range(max_steps):
-            if np.max(np.abs(self.x - self.x_ref)) > 0.5 * self.skin:
+            if self._list_stale():
                 self._rebuild()
             F, T, fn, c, p, wall_force = self.forces()
-            if k % 50 == 0 or k == max_steps - 1:
-                nc = c.sum()
-                mean_f = (fn.sum() + wall_force) / max(nc + 1, 1)
-                unbal = np.mean(np.linalg.norm(F, axis=1)) / mean_f if nc else math.inf
-                history.append((self.steps, p, unbal))
-                if k >= min_steps and abs(math.log(max(p, 1e-300) / p_target)) < 2 * _DEADBAND and unbal < tol:
-                    return history
-            # Cundall local damping: oppose each velocity component with a share of |F|
-            F = F - _DAMPING * np.abs(F) * np.sign(self.v)
-            T = T - _DAMPING * np.abs(T) * np.sign(self.w)
-            self.v += F * _DT
-            self.w += T / self.inertia * _DT
-            self.x += self.v * _DT
-            # servo on the cell: homogeneous (affine) strain of centres and walls
-            scale = strain_scale * max(1.0, p / p_target)
+            if k % 50 == 0 and k >= min_steps:
+                nc = int(c.sum())
+                mean_f = (fn.sum() + wall_force) / max(nc, 1)
+                unbal = np.sqrt((F * F).sum(axis=0)).mean() / mean_f if mean_f > 0 else math.inf
+                if abs(math.log(max(p, 1e-300) / p_target)) < 2 * _DEADBAND and unbal < tol:
+                    return True
+            if _INTEGRATOR == "fire":
+                self._fire_step(F, T)
+            else:
+                # Cundall local damping: oppose each velocity component with a share of |F|
+                F -= _DAMPING * np.abs(F) * np.sign(self.v)
+                T -= _DAMPING * np.abs(T) * np.sign(self.w)
+                self.v += F * _DT
+                self.w += T * (self.inv_inertia * _DT)
+                self.x += self.v * _DT
+            # servo: homogeneous (affine) strain of centres and walls together
             lnr = math.log(p_target / p) if p > 0 else math.inf
             if lnr > 1.0:  # far below the target (a gas): compress at the full rate
                 d_eps = _MAX_STRAIN_STEP
-            elif abs(lnr) < _DEADBAND:  # close enough: let the assembly settle, no chatter
+            elif abs(lnr) < _DEADBAND:
                 d_eps = 0.0
             else:
+                scale = strain_scale * max(1.0, p / p_target)
                 d_eps = min(_SERVO_GAIN * scale * max(lnr, -1.0), _MAX_STRAIN_STEP)
-            self.x *= 1.0 - d_eps
-            self.h *= 1.0 - d_eps
+            if d_eps:
+                self.x *= 1.0 - d_eps
+                self.h *= 1.0 - d_eps
             self.steps += 1
-        return history
+        return False
+
+
+def _cross(a, b):
+    """Row-wise cross product of (3, m) arrays (np.cross's fixed cost matters here)."""
+    out = np.empty_like(a)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
+
+
+def _deflate(pos, radius, pairs, overlap, target, gap, max_iter=20):
+    """Move the centres so that contact c has overlap target[c], keeping its network.
+
+    Gauss–Newton on the contact distances |xj - xi| = ri + rj - target: each step is
+    the minimum-norm displacement (LSQR from zero) that corrects the distances to first
+    order, so no rigid motion and no needless change creeps in. The contact network is
+    that of the jammed state; only the overlaps shrink -- uniformly scaled forces of an
+    equilibrated network stay balanced to first order. Pairs that were not in contact
+    must stay apart: any that would come within ``gap`` of touching is held at that gap
+    by an extra distance constraint, and the solve repeated.
+    Returns (positions, number of held-apart pairs, final max distance residual).
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.linalg import lsqr
+
+    n = len(radius)
+    x = pos.copy()
+    cons = pairs.copy()
+    dist_target = radius[pairs[:, 0]] + radius[pairs[:, 1]] - target
+    held = 0
+    for _outer in range(5):
+        m = len(cons)
+        rows = np.repeat(np.arange(m), 6)
+        for _ in range(max_iter):
+            d = x[cons[:, 1]] - x[cons[:, 0]]
+            dist = np.linalg.norm(d, axis=1)
+            g = dist - dist_target
+            if np.max(np.abs(g)) < 1e-6 * gap:
+                break
+            nrm = d / dist[:, None]
+            cols = np.concatenate([3 * cons[:, [0]] + np.arange(3), 3 * cons[:, [1]] + np.arange(3)], axis=1)
+            vals = np.concatenate([-nrm, nrm], axis=1)
+            jac = csr_matrix((vals.ravel(), (rows, cols.ravel())), shape=(m, 3 * n))
+            dx = lsqr(jac, -g, atol=1e-14, btol=1e-14, iter_lim=20 * m)[0]
+            x += dx.reshape(n, 3)
+        # non-contacts that came (nearly) into contact: hold them apart and redo
+        keys_all = cons[:, 0].astype(np.int64) * n + cons[:, 1]
+        near, _ = contact_pairs(x, radius, gap / (2 * radius.min()))
+        new = near[~np.isin(near[:, 0].astype(np.int64) * n + near[:, 1], keys_all)]
+        if len(new) == 0:
+            break
+        held += len(new)
+        cons = np.concatenate([cons, new])
+        dist_target = np.concatenate([dist_target, radius[new[:, 0]] + radius[new[:, 1]] + gap])
+    d = x[cons[:, 1]] - x[cons[:, 0]]
+    resid = float(np.max(np.abs(np.linalg.norm(d, axis=1) - dist_target)))
+    return x, held, resid
 
 
 def _porosity_in_hull(pos, radius, hull_pts, n_grid=64):
@@ -372,8 +477,13 @@ def packing_stats(pos, radius, boundary, kn: float = 1000.0, p0: float = 2.0, to
     }
 
 
+def _internal_rattlers(x, radius, n_internal):
+    """Rattlers among the would-be internal spheres of the current configuration."""
+    return find_rattlers(x, radius, shell_core_split(x, n_internal))
+
+
 def generate(seed: int = 1, n: int = 141, n_internal: int = 33, d_min: float = 0.4, d_max: float = 0.8,
-             generation_friction: float = 0.3, overlap_target: float = 1e-5) -> dict:
+             generation_friction: float = 0.1, overlap_target: float = 1e-5) -> dict:
     """Generate the random141 packing (see the module docstring for the method).
 
     Parameters: ``seed`` of ``numpy.random.default_rng`` (diameters first, then RSA
@@ -393,35 +503,61 @@ def generate(seed: int = 1, n: int = 141, n_internal: int = 33, d_min: float = 0
     if not (generation_friction >= 0 and overlap_target > 0):
         raise ValueError("need generation_friction >= 0 and overlap_target > 0")
     rng = np.random.default_rng(seed)
-    radius = 0.5 * rng.uniform(d_min, d_max, size=n)
+    drawn = 0.5 * rng.uniform(d_min, d_max, size=n)
+    radius = drawn.copy()
     vs = 4.0 / 3.0 * math.pi * np.sum(radius ** 3)
     half = 0.5 * (vs / _PHI_START) ** (1.0 / 3.0)
     pos = _rsa(rng, radius, half)
 
     dbar = 2.0 * radius.mean()
     dem = _Dem(pos, radius, half, generation_friction)
-    # jam: wall pressure ~ (kn/d)*(mean overlap/d) for Z*phi/pi ~ 1 (see Love–Weber)
+    # 1. jam: wall pressure ~ (kn/d)(mean overlap/d), as Love–Weber gives for Z·phi/pi ~ 1
     p_gen = _GEN_STRAIN / dbar
-    dem.run(p_gen, _GEN_STRAIN)
-    # deflate in two passes: the second corrects the overlap/pressure ratio measured after
-    # the first (contacts that open make it slightly nonlinear)
-    target = overlap_target * radius.mean()
-    p = p_gen
-    for _ in range(2):
-        _, _, fn, c, p_now, _ = dem.forces()
-        mean_ov = fn[c].mean()
-        p = p_now * target / mean_ov
-        dem.run(p, _GEN_STRAIN * p / p_gen, tol=_UNBALANCED_TOL)
+    converged = dem.run(p_gen, _GEN_STRAIN, _UNBALANCED_TOL)
 
-    pos = dem.x - dem.x.mean(axis=0)
+    # 2. rattler repair: an internal sphere left loose in its cage is grown until its cage
+    # holds it -- to the radius that reaches its 4th nearest neighbour's surface, capped
+    # at d_max/2 -- and the assembly re-equilibrated. Only the few loose (small) spheres
+    # change size; every change is reported in the stats.
+    r_cap = 0.5 * d_max
+    for _ in range(_REPAIR_ROUNDS):
+        rat = _internal_rattlers(dem.x.T, dem.r, n_internal)
+        rat = rat[dem.r[rat] < r_cap]
+        if len(rat) == 0:
+            break
+        r_new = dem.r.copy()
+        for i in rat:
+            gaps = np.linalg.norm(dem.x.T - dem.x[:, i], axis=1) - dem.r
+            gaps[i] = np.inf
+            r4 = np.partition(gaps, 3)[3]
+            r_new[i] = min(r_cap, max(r4 * (1.0 + _GEN_STRAIN), dem.r[i] * (1.0 + _REPAIR_MIN_GROWTH)))
+        dem.set_radius(r_new)
+        converged &= dem.run(p_gen, _GEN_STRAIN, _UNBALANCED_TOL)
+
+    # 3. deflate by construction: same contacts, overlaps scaled to the target mean,
+    # the weakest lifted to a floor so that every contact is unmistakably one
+    radius = dem.r.copy()
+    x = dem.x.T.copy()
+    pairs, ov = contact_pairs(x, radius)
+    target = overlap_target * radius.mean()
+    tov = np.maximum(ov * (target / ov.mean()), _OVERLAP_FLOOR * target)
+    x, n_held, resid = _deflate(x, radius, pairs, ov, tov, target)
+
+    pos = x - x.mean(axis=0)
     boundary = shell_core_split(pos, n_internal)
     stats = packing_stats(pos, radius, boundary)
+    grown = np.flatnonzero(radius != drawn)
     stats.update({
         "seed": int(seed),
         "generation_friction": float(generation_friction),
         "overlap_target": float(overlap_target),
         "dem_steps": int(dem.steps),
+        "dem_converged": bool(converged),
+        "n_held_apart": int(n_held),
+        "deflation_residual": resid,
         "cell_half_width": float(dem.h),
-        "solid_fraction_cell": float(vs / (2.0 * dem.h) ** 3),
+        "solid_fraction_cell": float(4.0 / 3.0 * math.pi * np.sum(radius ** 3) / (2.0 * dem.h) ** 3),
+        "n_grown": int(len(grown)),
+        "grown": [{"id": int(i), "drawn_radius": float(drawn[i]), "radius": float(radius[i])} for i in grown],
     })
     return {"pos": pos, "radius": radius, "boundary": boundary, "stats": stats}

@@ -101,11 +101,23 @@ SCHEMA: dict[str, Any] = {
         "geometry": Key("updated", str, one_of("updated", "small"), "updated geometry or small-displacement analysis"),
         "touch_tol": Key(1e-9, float, nonnegative, "pairs closer than (1 + touch_tol)(r1 + r2) count as touching"),
         "max_strain_increment": Key(0.01, float, positive, "a stage whose strain jump exceeds this is a loss of stability"),
+        "jump_factor": Key(10.0, float, positive, "a (sub)stage whose converged strain increment is off the tangent prediction by more than this factor is a snap-through, not a quasi-static step"),
         "rattlers": Key("exclude", str, one_of("exclude"), "internal spheres that cannot be held are taken out of the solve"),
         "timeout_s": Key(1800.0, float, positive, "wall-clock limit of a run"),
     },
-    "yade": _dem_common(0.8),
-    "liggghts": _dem_common(0.0),
+    "yade": {
+        **_dem_common(0.8),
+        "servo_modulus": Key(0.0, float, nonnegative, "servo modulus M (stress/strain); 0 = affine estimate from the packing's touching pairs"),
+        "progress_every": Key(50, int, nonnegative, "the script prints a line every N recorded stages (0: never)"),
+    },
+    # LIGGGHTS (gem/engines/liggghts.py): "damping" is the damping ratio of the contact
+    # dashpots (gamman/gammat of hooke/stiffness, both directions); LIGGGHTS has no Cundall
+    # local damping, so a fix viscous on the internal spheres damps the slow modes.
+    "liggghts": {
+        **_dem_common(0.0),
+        "viscous_damping": Key(0.5, float, nonnegative, "fix viscous on internal spheres: gamma = viscous_damping * 2 sqrt(kn m_mean)"),
+        "skin": Key(0.5, float, positive, "neighbour skin as a fraction of the smallest radius (finds exactly touching pairs)"),
+    },
 }
 
 _SECTIONS = [k for k, v in SCHEMA.items() if isinstance(v, dict)]

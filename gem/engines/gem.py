@@ -77,7 +77,7 @@ def simulate(scene, *, progress: bool | None = None):
                                           strain=eq.strain, volume=volume, previous_sliding=previous, converged=True,
                                           effort_name="iterations", effort=out.iterations, residual=out.residual,
                                           wall_s=time.perf_counter() - t0)
-        row.update(substeps=out.substeps, work=eq.work,
+        row.update(substeps=out.substeps, jump_ratio=out.jump_ratio, work=eq.work,
                    stored_energy=spring_energy(st.fn[keep], np.linalg.norm(st.ft[keep], axis=1), c["kn"], c["kt"]),
                    dissipation=eq.dissipation)
         rows.append(row)

@@ -170,8 +170,13 @@ def export(scene, out_dir: Path, *, strain_stages=None, ramp_checks: int = 20) -
     return script
 
 
+# pandas >= 3 parses floats exactly by default (and deprecates the option); pandas 2's
+# default parser may be off by an ulp, so ask it for round-trip parsing explicitly
+_EXACT = {} if int(pd.__version__.split(".")[0]) >= 3 else {"float_precision": "round_trip"}
+
+
 def _read_csv(path: Path, columns: list[str]) -> pd.DataFrame:
-    df = pd.read_csv(path, float_precision="round_trip")
+    df = pd.read_csv(path, **_EXACT)
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise ValueError(f"{path.name}: missing columns {missing}")

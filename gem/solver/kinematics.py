@@ -85,29 +85,33 @@ class ContactState:
         return self.fn[:, None] * self.normal + self.ft
 
 
-def evaluate(law: ContactLaw, pairs, radius, pos, disp, theta, ft_old, n_old, *,
-             small: bool, ref_pos=None, rotations: bool = True) -> ContactState:
+def evaluate(law: ContactLaw, pairs, radius, ref_pos, u, disp, theta, ft_old, n_old, *,
+             small: bool, rotations: bool = True) -> ContactState:
     """Forces of all candidate pairs for a trial configuration.
 
-    pos: current positions (N,3); disp: translation since the last equilibrium (N,3);
-    theta: scaled rotation since then (N,3); ft_old, n_old: tangential force and normal at
-    the last equilibrium. ``small``: small-displacement analysis — normals, branches and
-    distances stay those of ``ref_pos`` and the overlap changes by −n·Δ(u_B − u_A).
+    ref_pos: reference centres (N,3); u: displacement from the reference (N,3); disp:
+    translation since the last equilibrium (N,3); theta: scaled rotation since then (N,3);
+    ft_old, n_old: tangential force and normal at the last equilibrium. ``small``:
+    small-displacement analysis — normals, branches and distances stay the reference
+    ones and the overlap changes by −n·(u_B − u_A).
     """
     a, b = pairs[:, 0], pairs[:, 1]
     rsum = radius[a] + radius[b]
+    l0 = ref_pos[b] - ref_pos[a]
+    dist0 = np.linalg.norm(l0, axis=1)
+    du = u[b] - u[a]
     if small:
-        l = ref_pos[b] - ref_pos[a]
-        dist0 = np.linalg.norm(l, axis=1)
-        n = l / dist0[:, None]
-        total = (pos[b] - ref_pos[b]) - (pos[a] - ref_pos[a])
-        overlap = (rsum - dist0) - np.einsum("ij,ij->i", n, total)
+        l = l0
+        n = l0 / dist0[:, None]
+        overlap = (rsum - dist0) - np.einsum("ij,ij->i", n, du)
         dist = rsum - overlap
     else:
-        l = pos[b] - pos[a]
+        l = l0 + du
         dist = np.linalg.norm(l, axis=1)
         n = l / dist[:, None]
-        overlap = rsum - dist
+        # |l0 + du| − |l0| without cancellation: (2 l0·du + |du|²)/(|l| + |l0|)
+        growth = (2.0 * np.einsum("ij,ij->i", l0, du) + np.einsum("ij,ij->i", du, du)) / (dist + dist0)
+        overlap = (rsum - dist0) - growth
     active = overlap >= -law.touch_tol * rsum
     fn = np.where(active, law.kn * np.maximum(overlap, 0.0), 0.0)
 
@@ -151,6 +155,12 @@ def evaluate(law: ContactLaw, pairs, radius, pos, disp, theta, ft_old, n_old, *,
               + law.mu * law.kn * that[:, :, None] * n[s][:, None, :]
               + law.kt * ratio[:, None, None] * (P[s] - tt))
         D[s] = Ds
+    # Touching but unloaded contacts (fn = 0) "slide" at any tangential trial; their
+    # consistent tangent would drop kt and leave rotations without stiffness on the very
+    # first iteration from the stress-free state. Use the sticking tangent there: only
+    # Newton's path changes, the residual (and so the equilibrium) stays exact.
+    unloaded = sliding & (fn <= 0)
+    D[unloaded] = law.kn * n[unloaded][:, :, None] * n[unloaded][:, None, :] + law.kt * P[unloaded]
     D[~active] = 0.0
     geo = np.where(active & ~np.full_like(active, small), fn / dist, 0.0)
     return ContactState(normal=n, branch=l, dist=dist, overlap=overlap, active=active, fn=fn, ft=ft,

@@ -7,13 +7,13 @@ result does not depend on the iteration history, and the tangent is the consiste
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import time
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from gem.loadpath import boundary_positions
 from gem.solver import assembly, kinematics
 
 
@@ -21,7 +21,10 @@ from gem.solver import assembly, kinematics
 class Equilibrium:
     """A converged state: positions, boundary strain and the contact history."""
 
-    pos: np.ndarray            # (N,3)
+    pos: np.ndarray            # (N,3) current centres (about the boundary centre)
+    u: np.ndarray              # (N,3) displacement from the reference: kept apart from pos so
+                               # that overlaps never come from differences of nearly equal
+                               # distances (precision eps·|du|, not eps·d)
     strain: np.ndarray         # (3,)
     pairs: np.ndarray          # (m,2) candidate pairs (i<j)
     ft: np.ndarray             # (m,3) tangential force on id2 by id1
@@ -48,6 +51,7 @@ class Problem:
     max_iterations: int
     max_strain_increment: float
     p_scale: float                   # stress scale of the residual (p0)
+    jump_factor: float = 10.0        # converged strain off the tangent prediction by more: a snap
     candidate_margin: float = 0.1    # candidate pairs: gap < margin·(r1+r2)
     regularised_solves: int = 0      # linear solves that needed a diagonal shift (reported)
 
@@ -59,6 +63,7 @@ class StageResult:
     residual: float
     reason: str = ""
     equilibrium: Equilibrium | None = None
+    jump_ratio: float = 0.0   # |converged − predicted strain increment| / |predicted|
 
 
 def candidate_pairs(pos, radius, margin):
@@ -118,23 +123,47 @@ class _Trial:
         strain = z[nf:]
         disp = q[:, :3].copy()
         theta = q[:, 3:].copy()
-        bpos_new = boundary_positions(prob.ref_pos[self.bidx], prob.centre, strain)
-        disp[self.bidx] = bpos_new - eq.pos[self.bidx]
-        pos = eq.pos + disp
-        pos[self.bidx] = bpos_new  # exact, no drift
-        st = kinematics.evaluate(prob.law, self.pairs, prob.radius, pos, disp, theta, self.ft_old, self.n_old,
-                                 small=prob.small, ref_pos=prob.ref_pos, rotations=prob.dofs.rotations)
+        # boundary: u_b = −E (X_b − c) exactly (SPEC §2), its increment likewise
+        disp[self.bidx] = -(strain - eq.strain) * self.arm
+        u = eq.u + disp
+        u[self.bidx] = -strain * self.arm
+        pos = prob.ref_pos + u
+        st = kinematics.evaluate(prob.law, self.pairs, prob.radius, prob.ref_pos, u, disp, theta, self.ft_old,
+                                 self.n_old, small=prob.small, rotations=prob.dofs.rotations)
         F = assembly.generalised_forces(self.pairs, st, n, prob.dofs.rotations)
         R = F[prob.dofs.free]
         Fb = F.reshape(n, 6)[self.bidx, :3]
         Q = np.einsum("bk,bk->k", Fb, self.arm)
-        return pos, strain, st, F, R, Q
+        return pos, u, strain, st, F, R, Q
+
+
+def _residuals(prob: Problem, st, R, Q, strain, target):
+    """Stress-control residual G (force×length units) and the two relative residuals:
+    force/moment imbalance over the mean contact force, stress error over p0."""
+    W, _ = _weights(prob, strain)
+    G = Q - target * W
+    loaded = st.fn > 0
+    fscale = np.mean(np.linalg.norm(st.force[loaded], axis=1)) if loaded.any() else prob.law.kn * prob.radius.min() * 1e-12
+    force_res = np.max(np.abs(R)) / fscale if len(R) else 0.0
+    stress_res = np.max(np.abs(Q / W - target)) / prob.p_scale
+    return G, force_res, stress_res
+
+
+def jacobian(prob: Problem, pairs, st, strain, target) -> sp.csc_matrix:
+    """d[R; G]/dz: −Tᵀ K T on the free rows; Tᵀ K T − target·dW/dε on the stress rows."""
+    nf = prob.dofs.n_free
+    n = len(prob.radius)
+    K = assembly.stiffness(pairs, st, n, prob.dofs.rotations)
+    T = prob.dofs.T
+    A = (T.T @ K @ T).tocsr()
+    _, dW = _weights(prob, strain)
+    dWz = np.zeros((3, nf + 3))
+    dWz[:, nf:] = target[:, None] * dW
+    return sp.vstack([-A[:nf], A[nf:] - sp.csr_matrix(dWz)]).tocsc()
 
 
 def solve_stage(prob: Problem, eq: Equilibrium, target: np.ndarray, *, deadline: float | None = None) -> StageResult:
     """Newton–Raphson from ``eq`` to the equilibrium with normal stresses ``target``."""
-    import time
-
     n = len(prob.radius)
     pairs = candidate_pairs(eq.pos, prob.radius, prob.candidate_margin)
     for _attempt in range(3):  # redo once or twice if a new contact closed outside the candidates
@@ -145,17 +174,13 @@ def solve_stage(prob: Problem, eq: Equilibrium, target: np.ndarray, *, deadline:
         z[nf:] = eq.strain
         r_min = prob.radius.min()
         residual = np.inf
+        predicted = np.zeros(3)
         it = 0
         converged = False
         reason = ""
         while True:
-            pos, strain, st, F, R, Q = trial(z)
-            W, dW = _weights(prob, strain)
-            G = Q - target * W
-            loaded = st.fn > 0
-            fscale = np.mean(np.linalg.norm(st.force[loaded], axis=1)) if loaded.any() else prob.law.kn * r_min * 1e-12
-            force_res = np.max(np.abs(R)) / fscale if len(R) else 0.0
-            stress_res = np.max(np.abs(Q / W - target)) / prob.p_scale
+            pos, u, strain, st, F, R, Q = trial(z)
+            G, force_res, stress_res = _residuals(prob, st, R, Q, strain, target)
             residual = max(force_res, stress_res)
             if not np.isfinite(residual):
                 reason = "non-finite residual"
@@ -172,14 +197,7 @@ def solve_stage(prob: Problem, eq: Equilibrium, target: np.ndarray, *, deadline:
             if deadline is not None and time.monotonic() > deadline:
                 reason = "wall-clock limit"
                 break
-            K = assembly.stiffness(pairs, st, n, prob.dofs.rotations)
-            T = prob.dofs.T
-            A = (T.T @ K @ T).tocsr()
-            top = -A[:nf]
-            dWz = np.zeros((3, nf + 3))
-            dWz[:, nf:] = target[:, None] * dW
-            bottom = A[nf:] - sp.csr_matrix(dWz)
-            J = sp.vstack([top, bottom]).tocsc()
+            J = jacobian(prob, pairs, st, strain, target)
             rhs = -np.concatenate([R, G])
             dz = _solve(J, rhs, prob)
             if dz is None or not np.all(np.isfinite(dz)):
@@ -190,9 +208,18 @@ def solve_stage(prob: Problem, eq: Equilibrium, target: np.ndarray, *, deadline:
             if step > 0.25 * r_min:
                 dz *= 0.25 * r_min / step
             z = z + dz
+            if it == 0:
+                predicted = z[nf:] - eq.strain  # the tangent's answer from the last equilibrium
             it += 1
         if not converged:
             return StageResult(False, it, float(residual) if np.isfinite(residual) else 1e300, reason)
+        jump = np.max(np.abs(strain - eq.strain - predicted))
+        jump_ratio = jump / max(np.max(np.abs(predicted)), 1e-300)
+        if jump_ratio > prob.jump_factor:
+            # the equilibrium found is not the continuation of the last one: a snap-through
+            # (past a limit point under stress control), i.e. no quasi-static path to it
+            return StageResult(False, it, float(residual),
+                               f"equilibrium jump: strain off the tangent prediction by {jump:.3g} ({jump_ratio:.3g}x)", jump_ratio=jump_ratio)
         # contacts closing between spheres that were not candidates: extend and redo
         fresh = candidate_pairs(pos, prob.radius, 0.0 if prob.small else prob.law.touch_tol)
         known = set(map(tuple, pairs.tolist()))
@@ -203,9 +230,9 @@ def solve_stage(prob: Problem, eq: Equilibrium, target: np.ndarray, *, deadline:
     work = eq.work + float(np.sum(0.5 * (eq.Q + Q) * (strain - eq.strain)))
     # plastic work of the Coulomb corrector: |ft| times the slip it removed
     diss = eq.dissipation + float(np.sum(prob.law.mu * st.fn * st.slip))
-    new = Equilibrium(pos=pos, strain=strain.copy(), pairs=pairs, ft=st.ft.copy(), normal=st.normal.copy(),
+    new = Equilibrium(pos=pos, u=u, strain=strain.copy(), pairs=pairs, ft=st.ft.copy(), normal=st.normal.copy(),
                       dissipation=diss, work=work, Q=Q.copy(), contacts=st)
-    return StageResult(True, it, float(residual), "", new)
+    return StageResult(True, it, float(residual), "", new, jump_ratio=float(jump_ratio))
 
 
 def _solve(J, rhs, prob: Problem):

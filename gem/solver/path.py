@@ -29,23 +29,28 @@ def models_rotations(scene) -> bool:
 def build_problem(scene, packing) -> Problem:
     g = scene.data["gem"]
     c = scene.data["contact"]
+    # Work in coordinates about the boundary centre: overlaps are differences of nearly
+    # equal distances, and a scene placed far from the origin would otherwise lose
+    # digits to the absolute coordinates (the residual floor rises as eps·|x|/overlap).
     centre = boundary_centre(packing)
+    ref = packing.pos - centre
     rotations = models_rotations(scene)
     frozen = np.zeros(packing.n, bool)
     frozen[packing.rattlers] = True
-    dofs = assembly.make_dofmap(packing.boundary, packing.pos, centre, rotations=rotations,
+    dofs = assembly.make_dofmap(packing.boundary, ref, np.zeros(3), rotations=rotations,
                                 boundary_rotation_free=scene.data["boundary"]["rotation"] == "free", frozen=frozen)
     law = kinematics.ContactLaw(kn=c["kn"], kt=c["kt"], mu=friction_coefficient(c["friction_deg"]), touch_tol=g["touch_tol"])
-    return Problem(radius=packing.radius, boundary=packing.boundary, ref_pos=packing.pos.copy(), centre=centre,
-                   volume0=hull_volume(packing.pos[packing.boundary]), law=law, dofs=dofs,
+    return Problem(radius=packing.radius, boundary=packing.boundary, ref_pos=ref, centre=np.zeros(3),
+                   volume0=hull_volume(ref[packing.boundary]), law=law, dofs=dofs,
                    small=g["geometry"] == "small", tolerance=g["tolerance"], max_iterations=g["max_iterations"],
-                   max_strain_increment=g["max_strain_increment"], p_scale=scene.data["loading"]["p0"])
+                   max_strain_increment=g["max_strain_increment"], p_scale=scene.data["loading"]["p0"],
+                   jump_factor=g["jump_factor"])
 
 
 def initial_equilibrium(prob: Problem) -> Equilibrium:
     pairs = candidate_pairs(prob.ref_pos, prob.radius, prob.candidate_margin)
     l = prob.ref_pos[pairs[:, 1]] - prob.ref_pos[pairs[:, 0]]
-    return Equilibrium(pos=prob.ref_pos.copy(), strain=np.zeros(3), pairs=pairs, ft=np.zeros((len(pairs), 3)),
+    return Equilibrium(pos=prob.ref_pos.copy(), u=np.zeros_like(prob.ref_pos), strain=np.zeros(3), pairs=pairs, ft=np.zeros((len(pairs), 3)),
                        normal=l / np.linalg.norm(l, axis=1)[:, None])
 
 
@@ -60,6 +65,7 @@ class StageOutcome:
     substeps: int
     equilibrium: Equilibrium | None
     reason: str = ""
+    jump_ratio: float = 0.0
 
 
 def advance(prob: Problem, eq: Equilibrium, start: np.ndarray, target: np.ndarray, halvings_left: int,
@@ -90,7 +96,7 @@ def run_path(scene, packing, targets, *, timeout_s: float | None = None):
         res, pieces = advance(prob, eq, start, target, halvings, deadline)
         out = StageOutcome(stage=int(row.stage), phase=row.phase, target=target, converged=res.converged,
                            iterations=res.iterations, residual=res.residual, substeps=pieces,
-                           equilibrium=res.equilibrium, reason=res.reason)
+                           equilibrium=res.equilibrium, reason=res.reason, jump_ratio=res.jump_ratio)
         yield out, prob
         if not res.converged:
             return

@@ -18,7 +18,7 @@
 #       kn = 2 Ea Ra Eb Rb / (Ea Ra + Eb Rb),  ks = kn * nu
 #     so each sphere gets its own material with young = KN / R_i and
 #     poisson = KT / KN; then kn = KN and ks = KT exactly, whatever the radii.
-#   * no gravity (there is no GravityEngine in O.engines).
+#   * no gravity: O.engines holds no gravity engine at all.
 #   * boundary spheres: blockedDOFs 'xyzXYZ' (or 'xyz' if their rotation is
 #     free); they never feel forces but are moved by their velocity, which is set
 #     at every check so that they arrive exactly (drift-free: v = (x_target - x)

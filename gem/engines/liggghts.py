@@ -1,0 +1,528 @@
+"""LIGGGHTS adapter (docs/engine-contract.md): export a standalone deck, read its raw output.
+
+Translation only. The model and the stage protocol live in the deck template
+``templates/liggghts_deck.in`` (SPEC §2: ``hooke/stiffness`` + ``tangential history``
+with constant kn/kt from ``fix property/global``, boundary spheres by ``fix move
+variable``, internal spheres ``nve/sphere``, contact dashpots + ``fix viscous``, the
+stress servo and stage loop in LIGGGHTS' own input language). This module fills the
+template's ``@@KEY@@`` fields from a :class:`gem.scene.Scene`, writes the data the deck
+reads beside it (``packing.data``, ``targets_s{x,y,z}.txt``, ``stage_table.csv``) and turns
+the deck's raw outputs (``raw/``) into the neutral :class:`gem.engines.dem.RawRun` tables.
+
+Conventions translated here (and tested in tests/test_liggghts.py):
+
+* LIGGGHTS atom id = packing id + 1 (atom ids start at 1); type 1 = boundary, 2 = internal.
+* ``compute pair/gran/local pos id force force_normal force_tangential history delta``
+  always yields the 22 columns ``x1 y1 z1 x2 y2 z2 id1 id2 periodic fx fy fz fnx fny fnz
+  ftx fty ftz shx shy shz delta`` (fixed order whatever the keyword order), and the
+  force is the force ON id1. The contract wants the force BY id1 ON id2: its negative.
+  Rows are re-ordered so that id1 < id2.
+* Numbers: every float the deck writes uses ``%.17g`` (dumps) or ``$(...)`` immediate
+  evaluation (20 significant digits); ``${name}`` would round to 15 digits.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import functools
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import gem
+
+NAME = "liggghts"
+BINARY = os.environ.get("GEMWB_LIGGGHTS", "liggghts")
+DECK_NAME = "in.gem"
+DATA_NAME = "packing.data"
+TABLE_NAME = "stage_table.csv"
+TARGET_FILES = ("targets_sx.txt", "targets_sy.txt", "targets_sz.txt")
+RAW_DIR = "raw"
+LOG_NAME = "log.liggghts"   # only when run by hand; the harness keeps the screen output
+TEMPLATE = Path(__file__).with_name("templates") / "liggghts_deck.in"
+
+# compute pair/gran/local "pos id force force_normal force_tangential history delta":
+# fixed column order (count from the manual and compute_pair_gran_local.cpp; tested).
+LOCAL_COLUMNS = ["x1", "y1", "z1", "x2", "y2", "z2", "id1", "id2", "periodic",
+                 "fx", "fy", "fz", "fnx", "fny", "fnz", "ftx", "fty", "ftz",
+                 "shx", "shy", "shz", "delta"]
+
+STAGE_COLUMNS = ["stage", "phase", "target_sx", "target_sy", "target_sz", "ex", "ey", "ez",
+                 "sx", "sy", "sz", "steps", "unbalanced", "converged", "wall_s"]
+CONTACT_COLUMNS = ["stage", "id1", "id2", "fx", "fy", "fz", "nx", "ny", "nz", "fn", "ft", "overlap"]
+POSITION_COLUMNS = ["stage", "id", "x", "y", "z"]
+RAW_STAGE_COLUMNS = ["stage", "target_sx", "target_sy", "target_sz", "ex", "ey", "ez",
+                     "sx", "sy", "sz", "steps", "unbalanced", "dashpot_ratio", "converged", "step"]
+
+# Settings the deck needs. The scene's [liggghts] table (gem/scene.py) carries them with
+# explicit defaults; these values only fill keys a scene schema does not (yet) have.
+SETTING_DEFAULTS = {
+    "damping": 0.3,            # contact dashpot damping ratio (normal and tangential)
+    "viscous_damping": 0.5,    # fix viscous, as a ratio of 2*sqrt(kn*m)
+    "timestep_factor": 0.2,
+    "unbalanced_tol": 1e-4,
+    "stress_tol": 1e-4,
+    "servo_gain": 0.5,
+    "check_interval": 100,
+    "max_steps_per_stage": 200000,
+    "max_strain": 0.2,
+    "density": 2.65,
+    "density_scaling": True,
+    "skin": 0.5,               # neighbour skin, fraction of the smallest radius
+    "timeout_s": 3600.0,
+}
+
+
+def available() -> bool:
+    return shutil.which(BINARY) is not None
+
+
+@functools.lru_cache(maxsize=1)
+def version() -> str:
+    """LIGGGHTS' version from its banner, e.g. ``3.8.0`` (run in a temp dir: no stray log)."""
+    from gem.errors import EngineError
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = subprocess.run([BINARY, "-log", "none", "-h"], capture_output=True, text=True, timeout=60,
+                             stdin=subprocess.DEVNULL, cwd=tmp)
+    text = out.stdout + out.stderr
+    m = re.search(r"Version\s+LIGGGHTS-\w+\s+([0-9][\w.]*)", text)
+    if not m:
+        raise EngineError(f"could not read the version from `{BINARY} -h`", text[-2000:])
+    return m.group(1)
+
+
+def command(script: Path) -> list[str]:
+    """argv to run the deck (cwd = script.parent).
+
+    The screen output goes to stdout, so that the harness' log (dem.LOG_NAME) holds
+    everything LIGGGHTS says, ``ERROR:`` lines included; ``-log none`` avoids writing
+    it twice. By hand: ``liggghts -in in.gem -echo none -nocite -log log.liggghts -screen none``.
+    """
+    return [BINARY, "-in", Path(script).name, "-echo", "none", "-nocite", "-log", "none"]
+
+
+def manual_command(script: Path) -> list[str]:
+    return [BINARY, "-in", Path(script).name, "-echo", "none", "-nocite", "-log", LOG_NAME, "-screen", "none"]
+
+
+# --------------------------------------------------------------------------- export
+
+def settings_of(scene) -> dict:
+    s = dict(SETTING_DEFAULTS)
+    s.update(scene.data.get(NAME, {}))
+    return s
+
+
+def _g(v) -> str:
+    """A float the deck reads back bit-exactly."""
+    v = float(v)
+    if not math.isfinite(v):
+        raise ValueError(f"non-finite number {v!r} in the deck")
+    return repr(v)
+
+
+def derived_numbers(packing, contact: dict, settings: dict, p0: float) -> dict:
+    """Everything the deck needs that follows from scene + settings (documented in its header)."""
+    from gem.measures import hull_volume
+    from gem.loadpath import boundary_centre
+    from gem.packing import contact_pairs
+
+    pos, rad, bnd = packing.pos, packing.radius, packing.boundary
+    kn, kt = float(contact["kn"]), float(contact["kt"])
+    rho = float(settings["density"])
+    vol = 4.0 / 3.0 * math.pi * rad ** 3
+    if settings["density_scaling"]:
+        # every sphere gets the mass of the mean sphere volume: one critical step for all,
+        # and a single effective mass for every contact dashpot
+        m_ref = rho * float(vol.mean())
+        density = m_ref / vol
+    else:
+        density = np.full(len(rad), rho)
+    mass = density * vol
+    m_min = float(mass.min())
+    meff_ref = 0.5 * m_min          # effective mass of the lightest pair
+    # critical step of the stiffest contact spring on the lightest sphere; dt is
+    # timestep_factor of it (the factor covers many contacts per sphere, rotations with
+    # I = 0.4 m r^2, and the dashpots)
+    dt_crit = math.sqrt(m_min / max(kn, kt))
+    dt = float(settings["timestep_factor"]) * dt_crit
+    zeta = float(settings["damping"])
+    gamman = 2.0 * zeta * math.sqrt(kn / meff_ref)       # 1/s, LIGGGHTS multiplies by meff
+    gammat = 2.0 * zeta * math.sqrt(kt / meff_ref) if kt > 0 else 0.0
+    m_mean = float(mass.mean())
+    gamma_visc = float(settings["viscous_damping"]) * 2.0 * math.sqrt(kn * m_mean)   # force/velocity
+    # largest dashpot coefficient a sphere sees: normal dashpot at a relative speed of
+    # twice the sphere speed (heaviest pair), plus the viscous drag
+    meff_max = 0.5 * float(mass.max())
+    dashpot_coef = 2.0 * max(gamman, gammat) * meff_max + gamma_visc
+    centre = boundary_centre(packing)
+    v0 = hull_volume(pos[bnd])
+    # servo modulus: largest eigenvalue of the affine stiffness d sigma_i / d eps_j =
+    # (kn / V0) sum_c |l|^2 n_i^2 n_j^2 over the touching pairs of the start state
+    pairs, _ = contact_pairs(pos, rad, 1e-9)
+    if len(pairs):
+        l = pos[pairs[:, 1]] - pos[pairs[:, 0]]
+        ll = np.einsum("ci,ci->c", l, l)
+        n2 = l ** 2 / ll[:, None]
+        dmat = kn / v0 * np.einsum("c,ci,cj->ij", ll, n2, n2)
+        modulus = float(np.linalg.eigvalsh(dmat).max())
+        modulus_source = f"affine, {len(pairs)} touching pairs"
+    else:
+        modulus = kn / (2.0 * float(rad.mean()))
+        modulus_source = "kn / mean diameter (no touching pairs)"
+    d_mean = 2.0 * float(rad.mean())
+    return {
+        "centre": [float(v) for v in centre], "v0": float(v0),
+        "density": density, "mass_min": m_min, "mass_max": float(mass.max()),
+        "dt_crit": dt_crit, "dt": dt,
+        "dt_formula": "dt = timestep_factor * sqrt(m_min / max(kn, kt))",
+        "gamman": gamman, "gammat": gammat, "gamma_viscous": gamma_visc,
+        "dashpot_coef": dashpot_coef,
+        "servo_modulus": modulus, "servo_modulus_source": modulus_source,
+        "skin": float(settings["skin"]) * float(rad.min()),
+        "force_floor": 1e-9 * p0 * d_mean ** 2,
+        "n_touching": int(len(pairs)),
+    }
+
+
+def _data_file(packing, density) -> str:
+    pos, rad, bnd = packing.pos, packing.radius, packing.boundary
+    lo = pos.min(axis=0) - rad.max()
+    hi = pos.max(axis=0) + rad.max()
+    pad = 0.5 * (hi - lo)
+    lo, hi = lo - pad, hi + pad   # boundary m m m grows the box anyway
+    lines = [
+        "LIGGGHTS data file written by gem-workbench: atom id = packing id + 1, type 1 boundary, 2 internal",
+        "",
+        f"{packing.n} atoms",
+        "2 atom types",
+        "",
+        f"{_g(lo[0])} {_g(hi[0])} xlo xhi",
+        f"{_g(lo[1])} {_g(hi[1])} ylo yhi",
+        f"{_g(lo[2])} {_g(hi[2])} zlo zhi",
+        "",
+        "Atoms",
+        "",
+    ]
+    # atom_style granular: atom-ID atom-type diameter density x y z
+    for i in range(packing.n):
+        t = 1 if bnd[i] else 2
+        lines.append(f"{i + 1} {t} {_g(2 * rad[i])} {_g(density[i])} {_g(pos[i, 0])} {_g(pos[i, 1])} {_g(pos[i, 2])}")
+    return "\n".join(lines) + "\n"
+
+
+def _fill(text: str, values: dict) -> str:
+    for k, v in values.items():
+        text = text.replace(f"@@{k}@@", str(v))
+    left = re.findall(r"@@[A-Z0-9_]+@@", text)
+    if left:
+        raise ValueError(f"template fields not filled: {sorted(set(left))}")
+    return text
+
+
+def export(scene, out_dir: Path, *, strain_stages=None, strain_step: float = 2e-6) -> Path:
+    """Write ``in.gem`` and the data it reads into ``out_dir``; returns the deck path.
+
+    ``strain_stages`` (tests, sanity checks): rows ``(ex, ey, ez)`` of boundary strain to
+    drive to, in steps of at most ``strain_step`` per check, instead of the scene's
+    stress stages.
+    """
+    from gem.loadpath import stage_targets
+    from gem.packing import read_packing
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / RAW_DIR).mkdir(exist_ok=True)
+    for old in (out_dir / RAW_DIR).iterdir():   # the deck appends: start clean
+        if old.is_file():
+            old.unlink()
+    packing = read_packing(scene.packing_path)
+    settings = settings_of(scene)
+    contact = scene.data["contact"]
+    load = scene.data["loading"]
+    p0 = float(load["p0"])
+    d = derived_numbers(packing, contact, settings, p0)
+
+    if strain_stages is None:
+        targets = stage_targets(scene)
+        control, control_flag = "stress", 0
+        n_shear = int((targets["phase"] == "shear").sum())
+        complete = "max_stages" if load["path"] != "isotropic" and n_shear >= load["max_stages"] else "path_complete"
+        stol_abs = float(settings["stress_tol"]) * p0
+    else:
+        rows = [tuple(float(v) for v in r) for r in strain_stages]
+        targets = pd.DataFrame(rows, columns=["target_sx", "target_sy", "target_sz"])
+        targets.insert(0, "phase", "strain")
+        targets.insert(0, "stage", np.arange(1, len(rows) + 1))
+        control, control_flag = "strain", 1
+        complete = "path_complete"
+        stol_abs = 1e-14
+    if len(targets) == 0:
+        raise ValueError("no stages to run")
+
+    # the stage table: the three target columns the deck reads line by line, plus the
+    # full table (with phases) that parse() joins back
+    for col, fname in zip(("target_sx", "target_sy", "target_sz"), TARGET_FILES):
+        with open(out_dir / fname, "w") as fh:
+            fh.write(f"# {col} per stage ({control} control), one value per line, stage 1 first\n")
+            for row in targets.itertuples(index=False):
+                fh.write(f"{_g(getattr(row, col))}  # stage {int(row.stage)} {row.phase}\n")
+    targets.to_csv(out_dir / TABLE_NAME, index=False, float_format="%.17g")
+    (out_dir / DATA_NAME).write_text(_data_file(packing, d["density"]))
+
+    mu = math.tan(math.radians(float(contact["friction_deg"])))
+    free_rot = scene.data["boundary"]["rotation"] == "free"
+    settings_block = "\n".join(f"#   {k} = {json.dumps(v)}" for k, v in settings.items())
+    derived_block = "\n".join([
+        f"#   centre c = {d['centre']} (centroid of the boundary reference positions)",
+        f"#   V0 = {d['v0']!r} (convex hull of the boundary reference centres; V = V0 (1-ex)(1-ey)(1-ez))",
+        f"#   masses {d['mass_min']!r} .. {d['mass_max']!r} "
+        f"({'density scaled: every sphere has the mean sphere mass' if settings['density_scaling'] else 'uniform density'})",
+        f"#   dt_crit = sqrt(m_min / max(kn, kt)) = {d['dt_crit']!r};  dt = timestep_factor * dt_crit = {d['dt']!r}",
+        f"#   gamman = 2 damping sqrt(kn / meff) = {d['gamman']!r} 1/s, gammat = 2 damping sqrt(kt / meff) = {d['gammat']!r} 1/s"
+        f"  (meff = m_min / 2)",
+        f"#   fix viscous gamma = viscous_damping * 2 sqrt(kn m_mean) = {d['gamma_viscous']!r}",
+        f"#   dashpot coefficient for the settling test = {d['dashpot_coef']!r}",
+        f"#   servo modulus M = {d['servo_modulus']!r} ({d['servo_modulus_source']}: largest eigenvalue of"
+        f" (kn/V0) sum |l|^2 n_i^2 n_j^2);",
+        f"#     servo per check: e_i += servo_gain (T_i - sigma_i) / M",
+        f"#   stress tolerance = stress_tol * p0 = {stol_abs!r}",
+        f"#   neighbour skin = skin * r_min = {d['skin']!r}",
+        f"#   friction coefficient tan({float(contact['friction_deg'])!r} deg) = {mu!r}",
+    ])
+    header_scene = f"{scene.name}" + (f"  (overrides: {' '.join(scene.overrides)})" if scene.overrides else "")
+    values = {
+        "VERSION": gem.__version__,
+        "SCENE": header_scene,
+        "SCENE_FILE": str(scene.source),
+        "PACKING": str(scene.packing_path),
+        "N_TOTAL": packing.n,
+        "N_BOUNDARY": int(packing.boundary.sum()),
+        "N_INTERNAL": int((~packing.boundary).sum()),
+        "CONTROL": control + (" servo" if control == "stress" else " ramp"),
+        "N_STAGES": len(targets),
+        "DECK_NAME": DECK_NAME,
+        "SETTINGS_BLOCK": settings_block + f"\n#   written {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}",
+        "DERIVED_BLOCK": derived_block,
+        "SKIN": _g(d["skin"]),
+        "KN": _g(contact["kn"]),
+        "KT": _g(contact["kt"]),
+        "GAMMAN": _g(d["gamman"]),
+        "GAMMAT": _g(d["gammat"]),
+        "COF": _g(mu),
+        "DT": _g(d["dt"]),
+        "CX": _g(d["centre"][0]), "CY": _g(d["centre"][1]), "CZ": _g(d["centre"][2]),
+        "V0": _g(d["v0"]),
+        "P0": _g(p0),
+        "STRESS_TOL_ABS": _g(stol_abs),
+        "UNBALANCED_TOL": _g(settings["unbalanced_tol"]),
+        "SERVO_GAIN": _g(settings["servo_gain"]),
+        "MODULUS": _g(d["servo_modulus"]),
+        "CHECK_INTERVAL": int(settings["check_interval"]),
+        "MAX_STEPS_PER_STAGE": int(settings["max_steps_per_stage"]),
+        "MAX_STRAIN": _g(settings["max_strain"]),
+        "CONTROL_FLAG": control_flag,
+        "STRAIN_STEP": _g(strain_step),
+        "DASHPOT_COEF": _g(d["dashpot_coef"]),
+        "FORCE_FLOOR": _g(d["force_floor"]),
+        "LOCAL_FORMAT": " ".join(["%.17g"] * len(LOCAL_COLUMNS)),
+        "COMPLETE_REASON": complete,
+        "VISCOUS_FIX": (f"fix             visc internal viscous {_g(d['gamma_viscous'])}"
+                        if d["gamma_viscous"] > 0 else "# (no fix viscous: viscous_damping = 0)"),
+        "BOUNDARY_ROTATION_FIXES": (
+            "fix             brot boundary nve/sphere   # boundary.rotation = free: spins integrated,"
+            " positions overridden by fix move" if free_rot else
+            "# boundary.rotation = fixed: boundary spheres are not integrated, their spin stays 0"),
+        "BOUNDARY_SETFORCE_FIX": (
+            "fix             bzero boundary setforce 0.0 0.0 0.0   # keeps nve/sphere from adding to the prescribed"
+            " boundary velocity (torques are kept)" if free_rot else "# (no setforce: boundary.rotation = fixed)"),
+    }
+    text = _fill(TEMPLATE.read_text(), values)
+    deck = out_dir / DECK_NAME
+    deck.write_text(text)
+    (out_dir / "export.json").write_text(json.dumps({
+        "engine": NAME, "workbench_version": gem.__version__, "scene": scene.name, "control": control,
+        "settings": settings,
+        "derived": {k: v for k, v in d.items() if k != "density"},
+        "density_min_max": [float(np.min(d["density"])), float(np.max(d["density"]))],
+        "friction_coefficient": mu,
+        "kn": float(contact["kn"]),
+    }, indent=2) + "\n")
+    return deck
+
+
+# --------------------------------------------------------------------------- parse
+
+def _blocks(path: Path):
+    """LAMMPS dump blocks: yields (timestep, header columns, ndarray rows)."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines()
+    i, n = 0, len(lines)
+    while i < n:
+        if not lines[i].startswith("ITEM: TIMESTEP"):
+            i += 1
+            continue
+        step = int(lines[i + 1])
+        count = int(lines[i + 3])
+        j = i + 4
+        while not lines[j].startswith("ITEM: ATOMS") and not lines[j].startswith("ITEM: ENTRIES"):
+            j += 1
+        cols = lines[j].split()[2:]
+        body = lines[j + 1:j + 1 + count]
+        arr = np.array([[float(v) for v in ln.split()] for ln in body], float).reshape(count, len(cols))
+        yield step, cols, arr
+        i = j + 1 + count
+
+
+def contacts_from_local(arr: np.ndarray) -> pd.DataFrame:
+    """pair/gran/local rows (LOCAL_COLUMNS) -> contract contacts (no stage column).
+
+    Force BY id1 ON id2 = -(force on id1); normal id1 -> id2; rows with id1 < id2.
+    """
+    a = np.asarray(arr, float).reshape(-1, len(LOCAL_COLUMNS))
+    x1, x2 = a[:, 0:3], a[:, 3:6]
+    id1 = np.rint(a[:, 6]).astype(int) - 1
+    id2 = np.rint(a[:, 7]).astype(int) - 1
+    f_on_1 = a[:, 9:12]
+    f = -f_on_1                      # by id1 on id2
+    swap = id1 > id2
+    id1s = np.where(swap, id2, id1)
+    id2s = np.where(swap, id1, id2)
+    f = np.where(swap[:, None], -f, f)
+    xa = np.where(swap[:, None], x2, x1)
+    xb = np.where(swap[:, None], x1, x2)
+    l = xb - xa
+    dist = np.linalg.norm(l, axis=1)
+    n = l / np.where(dist > 0, dist, 1.0)[:, None]
+    fn = np.einsum("ci,ci->c", f, n)
+    ft = np.linalg.norm(f - fn[:, None] * n, axis=1)
+    out = pd.DataFrame({"id1": id1s, "id2": id2s, "fx": f[:, 0], "fy": f[:, 1], "fz": f[:, 2],
+                        "nx": n[:, 0], "ny": n[:, 1], "nz": n[:, 2], "fn": fn, "ft": ft,
+                        "overlap": a[:, 21]})
+    return out.sort_values(["id1", "id2"], kind="stable").reset_index(drop=True)
+
+
+def _loop_times(log_text: str) -> dict:
+    """Cumulative LIGGGHTS loop time at each 'GEMSTAGE_DONE k' / end marker."""
+    out, total = {}, 0.0
+    for line in log_text.splitlines():
+        if line.startswith("Loop time of "):
+            try:
+                total += float(line.split()[3])
+            except (IndexError, ValueError):
+                pass
+        elif line.startswith("GEMSTAGE_DONE "):
+            out[int(line.split()[1])] = total
+    out["end"] = total
+    return out
+
+
+def parse(work_dir: Path):
+    """``raw/`` + ``end_reason.txt`` + the log -> :class:`gem.engines.dem.RawRun`."""
+    from gem.engines.dem import RawRun, LOG_NAME as HARNESS_LOG
+    from gem.errors import EngineError
+
+    work = Path(work_dir)
+    raw = work / RAW_DIR
+    log_text = ""
+    for name in (HARNESS_LOG, LOG_NAME):
+        if (work / name).is_file():
+            log_text = (work / name).read_text(errors="replace")
+            break
+    if "ERROR" in log_text and re.search(r"^ERROR", log_text, re.M):
+        line = re.search(r"^ERROR.*$", log_text, re.M).group(0)
+        raise EngineError(f"LIGGGHTS reported: {line}", "\n".join(log_text.splitlines()[-30:]))
+    end_path = raw / "end_reason.txt"
+    if not end_path.is_file():
+        raise EngineError(f"LIGGGHTS wrote no {RAW_DIR}/end_reason.txt (the deck did not start its stage loop)")
+    end_text = end_path.read_text().strip()
+    reason, _, detail = end_text.partition(" ")
+    if reason == "running":
+        raise EngineError("the LIGGGHTS deck stopped inside its stage loop (end_reason.txt still says 'running')",
+                          "\n".join(log_text.splitlines()[-30:]))
+    table = pd.read_csv(work / TABLE_NAME, float_precision="round_trip")
+    rs = pd.read_csv(raw / "stages_raw.txt", sep=r"\s+", float_precision="round_trip")
+    missing = [c for c in RAW_STAGE_COLUMNS if c not in rs.columns]
+    if missing:
+        raise EngineError(f"stages_raw.txt: missing columns {missing}")
+    for c in ("stage", "steps", "converged", "step"):
+        rs[c] = np.rint(rs[c].astype(float)).astype(int)
+    phase = dict(zip(table["stage"].astype(int), table["phase"].astype(str)))
+    loop = _loop_times(log_text)
+    stages = rs.copy()
+    stages["phase"] = [phase.get(int(k), "?") for k in stages["stage"]]
+    stages["wall_s"] = [loop.get(int(k), loop["end"]) if c == 1 else loop["end"]
+                        for k, c in zip(stages["stage"], stages["converged"])]
+    if len(stages) and (stages["converged"].iloc[:-1] == 0).any():
+        raise EngineError("LIGGGHTS output: a non-converged stage before the last row")
+
+    step_to_stage = {int(s): int(k) for s, k, c in zip(rs["step"], rs["stage"], rs["converged"]) if c == 1}
+    ctabs, ptabs = [], []
+    for step, cols, arr in _blocks(raw / "contacts.dump"):
+        if len(cols) != len(LOCAL_COLUMNS):
+            raise EngineError(f"contacts.dump: {len(cols)} columns, expected {len(LOCAL_COLUMNS)}")
+        if step not in step_to_stage:
+            continue
+        c = contacts_from_local(arr)
+        c.insert(0, "stage", step_to_stage[step])
+        ctabs.append(c)
+    for step, cols, arr in _blocks(raw / "positions.dump"):
+        if step not in step_to_stage:
+            continue
+        p = pd.DataFrame(arr, columns=cols)
+        p = pd.DataFrame({"stage": step_to_stage[step], "id": np.rint(p["id"]).astype(int) - 1,
+                          "x": p["x"], "y": p["y"], "z": p["z"]}).sort_values("id")
+        ptabs.append(p)
+    contacts = pd.concat(ctabs, ignore_index=True) if ctabs else pd.DataFrame(columns=CONTACT_COLUMNS)
+    positions = pd.concat(ptabs, ignore_index=True) if ptabs else pd.DataFrame(columns=POSITION_COLUMNS)
+    recorded = set(step_to_stage.values())
+    if set(contacts["stage"].unique()) - recorded or len(set(positions["stage"].unique())) != len(recorded):
+        raise EngineError("LIGGGHTS output: dumps and stage table disagree")
+
+    extra = {"liggghts": _diagnostics(work, stages, contacts, rs)}
+    return RawRun(stages=stages[STAGE_COLUMNS].reset_index(drop=True), contacts=contacts[CONTACT_COLUMNS],
+                  positions=positions[POSITION_COLUMNS].reset_index(drop=True),
+                  end_reason=reason, end_detail=detail, extra_meta=extra)
+
+
+def _diagnostics(work: Path, stages, contacts, rs) -> dict:
+    """Numbers for meta.json: derived deck numbers, effort, and the dashpot share."""
+    info = {}
+    exp = work / "export.json"
+    if exp.is_file():
+        e = json.loads(exp.read_text())
+        info.update(e.get("derived", {}))
+        info["density_min_max"] = e.get("density_min_max")
+        kn = e.get("kn")
+        mu = e.get("friction_coefficient")
+    else:
+        kn = mu = None
+    info["steps_total"] = int(rs["steps"].sum())
+    info["dashpot_ratio_max"] = float(rs["dashpot_ratio"].max()) if len(rs) else 0.0
+    info["contact_detection"] = ("pairs within r1 + r2 + skin are neighbours; a pair is a contact while"
+                                 " r1 + r2 - |x2 - x1| > 0 (exactly touching start pairs engage at the first"
+                                 " overlap)")
+    info["units"] = "LIGGGHTS 'si' units are used as a consistent unit system; numbers are the scene's"
+    if kn and len(contacts):
+        spring = kn * contacts["overlap"].to_numpy()
+        fn = contacts["fn"].to_numpy()
+        ok = spring > 0
+        share = np.abs(fn[ok] - spring[ok]) / spring[ok]
+        # the normal force LIGGGHTS caps friction with includes the dashpot part:
+        # |fn_total - kn*overlap| / (kn*overlap) at the recorded states
+        info["dashpot_share_of_fn_max"] = float(share.max()) if len(share) else 0.0
+        info["dashpot_share_of_fn_median"] = float(np.median(share)) if len(share) else 0.0
+        if mu:
+            ratio = contacts["ft"].to_numpy()[ok] / (mu * fn[ok])
+            near = ratio[ratio > 1 - 1e-3]
+            info["sliding_ratio_min_of_near_cap"] = float(near.min()) if len(near) else None
+    return info
