@@ -57,8 +57,16 @@ def simulate(scene, *, progress: bool | None = None):
 
         bar = tqdm(total=len(targets), desc=f"gem {scene.name}", unit="stage", leave=False)
     total_iterations = 0
+    from gem.packing import contact_pairs
+
+    touching, _ = contact_pairs(packing.pos, packing.radius, scene.data["gem"]["touch_tol"])
     for out, prob in run_path(scene, packing, targets, timeout_s=scene.data["gem"]["timeout_s"]):
         total_iterations += out.iterations
+        if not out.converged and len(touching) == 0:
+            end_reason = "loss_of_stability"
+            end_detail = ("no contact in the initial packing (no pair within gem.touch_tol of touching): "
+                          "nothing carries load, a quasi-static method cannot start")
+            break
         if not out.converged:
             if out.reason == "wall-clock limit":
                 raise EngineError(f"gem: wall-clock limit gem.timeout_s = {scene.data['gem']['timeout_s']:g} s reached at stage {out.stage}")

@@ -1,0 +1,100 @@
+"""GEM at the extremes: every case has a clear outcome, never a NaN, never a hang.
+
+Problems (fcc14, μσ = 0 unless stated) and the outcome each must give:
+- friction 0: tangential forces vanish, so rotations carry no stiffness and are not
+  modelled at all (meta model.rotational_dofs = false). The isolated FCC cell is then a
+  mechanism — a face sphere is pushed out of the cell by its four face neighbours and
+  nothing resists along its face normal — so stage 1 already has no equilibrium: a
+  reported loss of stability with nothing recorded, not a regularised answer;
+- friction 89°: nothing slides before the path completes (σy → 0);
+- kt/kn = 1e-6: the face spheres are held along their face normal only by kt, so the
+  cell again cannot be held: loss of stability at stage 1; kt/kn = 10: converges;
+- kn, kt, p0 and the increments all scaled by 1e-6 or 1e+6: the same dimensionless
+  answer (strains, stress ratios) to 1e-8, as kn/(p0·d) is unchanged;
+- an increment 100× the scene's (Δσz = 6): the one shear stage is past the peak, the
+  sub-steps cannot reach it, the path ends cleanly after consolidation;
+- loading well past the peak: the path ends at a recorded stage, nothing after it;
+- barely separated spheres (gaps 1e-6·d): no contact carries load — a clear end.
+"""
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from conftest import write_scene
+from gem.engines.gem import simulate
+from gem.packing import fcc14, Packing
+from gem.scene import load_scene
+
+
+def run(fcc14_scene, *ov):
+    return simulate(fcc14_scene(*ov, "loading.mu_sigma=0"), progress=False)
+
+
+def no_nan(stages, contacts):
+    for df in (stages, contacts):
+        num = df.select_dtypes("number").drop(columns=["mu_sigma"], errors="ignore")
+        assert np.isfinite(num.to_numpy(dtype=float)).all()
+
+
+def test_frictionless_fcc_cell_is_a_mechanism(fcc14_scene):
+    stages, contacts, meta = run(fcc14_scene, "contact.friction_deg=0")
+    assert meta["model"]["rotational_dofs"] is False
+    assert meta["end_reason"] == "loss_of_stability" and len(stages) == 0
+    assert "stage 1 " in meta["end_detail"]
+
+
+def test_friction_89_never_slides(fcc14_scene):
+    stages, contacts, meta = run(fcc14_scene, "contact.friction_deg=89")
+    no_nan(stages, contacts)
+    assert meta["end_reason"] == "path_complete"
+    assert (stages["n_sliding"] == 0).all()
+
+
+def test_tiny_kt_cannot_hold_the_cell(fcc14_scene):
+    stages, contacts, meta = run(fcc14_scene, "contact.kt=1.422e-4")
+    assert meta["end_reason"] == "loss_of_stability" and len(stages) == 0
+
+
+def test_large_kt_converges(fcc14_scene):
+    stages, contacts, meta = run(fcc14_scene, "contact.kt=1422.0")
+    no_nan(stages, contacts)
+    assert len(stages) > 84 and (stages["residual"] <= 1e-10).all()
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1e6])
+def test_stiffness_scale_gives_the_same_dimensionless_answer(fcc14_scene, scale):
+    def scaled(s):
+        return [f"contact.kn={142.2 * s!r}", f"contact.kt={99.54 * s!r}", f"loading.p0={5.0 * s!r}",
+                f"loading.iso_increment={0.06 * s!r}", f"loading.increment={0.06 * s!r}", "loading.max_stages=60"]
+    base, _, _ = run(fcc14_scene, *scaled(1.0))
+    other, c, _ = run(fcc14_scene, *scaled(scale))
+    no_nan(other, c)
+    assert len(base) == len(other) == 144
+    e0, e1 = base[["ex", "ey", "ez"]].to_numpy(), other[["ex", "ey", "ez"]].to_numpy()
+    assert_allclose(e1, e0, rtol=0, atol=1e-8 * np.abs(e0).max())
+    assert_allclose(other["stress_ratio"], base["stress_ratio"], rtol=0, atol=1e-9)
+    assert (other["n_sliding"].to_numpy() == base["n_sliding"].to_numpy()).all()
+
+
+def test_huge_increment_ends_cleanly(fcc14_scene):
+    stages, contacts, meta = simulate(fcc14_scene("loading.increment=6.0", "loading.mu_sigma=-1"), progress=False)
+    no_nan(stages, contacts)
+    assert meta["end_reason"] == "loss_of_stability"
+    assert len(stages) == 84 and (stages["phase"] == "isotropic").all()
+
+
+def test_loading_past_the_peak_stops_at_the_last_equilibrium(fcc14_scene):
+    stages, contacts, meta = simulate(fcc14_scene("loading.mu_sigma=-1"), progress=False)
+    assert meta["end_reason"] == "loss_of_stability"
+    assert meta["last_converged_stage"] == stages["stage"].max() == len(stages)
+    assert contacts["stage"].max() == len(stages)
+    assert stages["stress_ratio"].iloc[-1] > 0.5
+
+
+def test_barely_separated_spheres(tmp_path):
+    p = fcc14(0.02)
+    sep = Packing(pos=p.pos * (1 + 1e-6), radius=p.radius, boundary=p.boundary)
+    scene = load_scene(write_scene(tmp_path, sep, kn=142.2, kt=99.54, p0=5.0, iso_increment=0.06))
+    stages, contacts, meta = simulate(scene, progress=False)
+    assert meta["end_reason"] == "loss_of_stability" and len(stages) == 0
+    assert "no contact" in meta["end_detail"]

@@ -1,0 +1,119 @@
+"""Packings: the fcc14 cell exactly, the CSV round trip, validation and rattlers.
+
+- fcc14 (SPEC §3.1): 8 corner + 6 face spheres of diameter d in a cube of edge d√2;
+  exactly 36 touching pairs — 24 corner–face and 12 face–face — at distance d (to 1e-15·d);
+- write/read is repr-exact; ``gemwb pack`` reproduces the committed packings byte for byte;
+- bad packings are refused naming file and value: coincident centres, zero radius, gross
+  overlap, wrong roles; an internal sphere with fewer than 4 contacts is a rattler.
+"""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from conftest import ROOT
+from gem.errors import BadInput
+from gem.packing import Packing, contact_pairs, fcc14, find_rattlers, read_packing, to_csv_text, validate, write_packing
+
+PACKINGS = ROOT / "reference_runs" / "packings"
+
+
+def test_fcc14_has_36_touching_pairs():
+    p = fcc14(0.02)
+    pairs, overlap = contact_pairs(p.pos, p.radius, 1e-9)
+    assert len(pairs) == 36
+    kinds = p.boundary[pairs].sum(axis=1)
+    assert (kinds == 1).sum() == 24 and (kinds == 0).sum() == 12 and (kinds == 2).sum() == 0
+    assert_allclose(np.linalg.norm(p.pos[pairs[:, 1]] - p.pos[pairs[:, 0]], axis=1), 0.02, rtol=1e-15)
+    assert np.abs(overlap).max() < 1e-15 * 0.02
+    edge = p.pos[p.boundary].max(axis=0) - p.pos[p.boundary].min(axis=0)
+    assert_allclose(edge, 0.02 * np.sqrt(2), rtol=1e-15)
+    validate(p)
+    assert len(p.rattlers) == 0
+
+
+def test_csv_round_trip_is_exact(tmp_path):
+    p = fcc14(0.0123)
+    write_packing(p, tmp_path / "p.csv")
+    q = read_packing(tmp_path / "p.csv")
+    assert np.array_equal(p.pos, q.pos) and np.array_equal(p.radius, q.radius) and np.array_equal(p.boundary, q.boundary)
+
+
+@pytest.mark.parametrize("kind,args", [("fcc14", []), ("random141", ["--seed", "1"])])
+def test_generator_reproduces_committed_packing(tmp_path, kind, args):
+    committed = PACKINGS / f"{kind}.csv"
+    if not committed.exists():
+        pytest.skip(f"{committed} not generated yet")
+    out = tmp_path / f"{kind}.csv"
+    r = subprocess.run([sys.executable, "-m", "gem", "pack", kind, *args, "-o", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert out.read_bytes() == committed.read_bytes()
+
+
+def test_fcc14_diameter_option(tmp_path):
+    out = tmp_path / "f.csv"
+    r = subprocess.run([sys.executable, "-m", "gem", "pack", "fcc14", "--diameter", "2", "-o", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0
+    assert_allclose(read_packing(out).radius, 1.0)
+
+
+def bad(tmp_path, rows):
+    f = tmp_path / "bad.csv"
+    f.write_text("id,x,y,z,radius,role\n" + "\n".join(rows) + "\n")
+    return f
+
+
+def good_rows():
+    return to_csv_text(fcc14(1.0)).splitlines()[1:]
+
+
+def test_coincident_centres_refused(tmp_path):
+    rows = good_rows()
+    rows[13] = "13," + ",".join(rows[12].split(",")[1:])
+    with pytest.raises(BadInput, match="coincident centres"):
+        read_packing(bad(tmp_path, rows))
+
+
+def test_zero_radius_refused(tmp_path):
+    rows = good_rows()
+    cells = rows[3].split(",")
+    cells[4] = "0"
+    rows[3] = ",".join(cells)
+    with pytest.raises(BadInput, match=r"radius of id 3 = 0.0: radius must be > 0"):
+        read_packing(bad(tmp_path, rows))
+
+
+def test_gross_overlap_refused(tmp_path):
+    rows = good_rows()
+    cells = rows[13].split(",")
+    cells[4] = "0.6"  # face sphere 13 now overlaps its neighbours by 0.1 = 20 % of r
+    rows[13] = ",".join(cells)
+    with pytest.raises(BadInput, match="overlap"):
+        read_packing(bad(tmp_path, rows))
+
+
+def test_bad_role_and_ids(tmp_path):
+    rows = good_rows()
+    rows[0] = rows[0].replace("boundary", "wall")
+    with pytest.raises(BadInput, match="role of id 0 = 'wall'"):
+        read_packing(bad(tmp_path, rows))
+    rows = good_rows()
+    rows[0] = "5" + rows[0][1:]
+    with pytest.raises(BadInput, match="ids must be 0..N-1"):
+        read_packing(bad(tmp_path, rows))
+
+
+def test_rattlers_detected():
+    """fcc14 plus an internal sphere floating in a corner of the cell: a rattler (0 contacts);
+    the same cell's face spheres (8 contacts each, not in one hemisphere) are not."""
+    p = fcc14(1.0)
+    pos = np.vstack([p.pos, [[0.0, 0.0, 0.0]]])
+    pos[-1] = [0.0, 0.0, 0.0]
+    q = Packing(pos=pos, radius=np.r_[p.radius, 0.1], boundary=np.r_[p.boundary, False])
+    assert find_rattlers(q.pos, q.radius, q.boundary).tolist() == [14]
+    # a sphere touched from one side only (3 contacts within a hemisphere) is a rattler too
+    lone = Packing(pos=np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0.45, 0.45, 0.45], [5, 5, 5], [5, 6, 5], [6, 5, 5.0]]),
+                   radius=np.array([0.5, 0.5, 0.5, 0.5, 0.1, 0.5, 0.5, 0.5]), boundary=np.array([True, False, True, True, True, True, True, True]))
+    assert 1 in find_rattlers(lone.pos, lone.radius, lone.boundary).tolist()
