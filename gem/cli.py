@@ -53,14 +53,12 @@ def cmd_check(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from gem.engines import run
+    from gem.api import run
 
     scene = _scene(args)
     out = Path(args.output) if args.output else Path("runs") / f"{scene.name}-{args.engine}"
-    path = run(scene, args.engine, out)
-    from gem.rundir import read_run
-
-    r = read_run(path)
+    r = run(scene, args.engine, out)
+    path = r.path
     st, m = r.stages, r.meta
     slips = int(st["n_slip_onsets"].sum()) if len(st) else 0
     print(f"{scene.name} [{args.engine}]: {len(st)} stages, {slips} slip onsets, end: {m['end_reason']}"

@@ -21,9 +21,13 @@ Conventions (also written into every report):
   but listed in the report as *model differences*: such a comparison measures the model
   change, not only the methods.
 - **Reference.** ``reference`` if given, else the first GEM run, else the first run.
-- **Parts.** ``pre_slip``: matched stages before the reference's first slip onset (the
-  whole path if the reference never slips); ``whole``: every matched stage; ``slip``,
-  ``end``, ``effort``: per-run slip, end-of-path and cost measures.
+- **Parts.** ``pre_slip``: matched stages before the reference's first slip onset in the
+  shear phase (the whole path if it never slips there); ``whole``: every matched stage;
+  ``slip``, ``end``, ``effort``: per-run slip, end-of-path and cost measures.
+- **First slip** is the first slip event of the *shear* phase. A random packing can have a
+  few contacts slip while it is consolidated from the stress-free touching state (the
+  generated random141 has one at stage 1): counting those would leave no pre-slip part at
+  all, so they are counted apart (``consolidation_slip_events``) and the report warns.
 - **Relative strain differences** are ``|q_run − q_ref|`` divided by the reference's
   max ``|q_ref|`` over the same stages (so they are defined where q crosses zero, e.g. γoct
   in the isotropic phase); the divisor is floored at ``SCALE_FLOOR`` × the largest
@@ -242,14 +246,21 @@ class SlipData:
     sliding: dict                # stage -> frozenset of (id1, id2) pairs (id1 < id2)
     events: dict                 # stage -> frozenset of pairs starting to slide there
     onset: dict                  # pair -> first stage it slides
+    phase: dict = field(default_factory=dict)   # stage -> "isotropic" | "shear"
 
-    def first_slip(self, upto: int | None = None):
+    def first_slip(self, upto: int | None = None, shear_only: bool = True):
+        """First stage with a slip event; by default the first in the shear phase (slips
+        during isotropic consolidation are counted by :meth:`consolidation_events`)."""
         for st in self.stages:
             if upto is not None and st > upto:
                 return None
-            if self.events.get(st):
+            if self.events.get(st) and (not shear_only or self.phase.get(st, "shear") != "isotropic"):
                 return st
         return None
+
+    def consolidation_events(self, upto: int | None = None) -> int:
+        return sum(len(self.events[st]) for st in self.stages
+                   if self.phase.get(st) == "isotropic" and (upto is None or st <= upto))
 
     def groups(self, upto: int | None = None) -> list[tuple[int, int]]:
         return [(st, len(self.events[st])) for st in self.stages
@@ -257,7 +268,9 @@ class SlipData:
 
 
 def slip_data(run: Run) -> SlipData:
-    st = _converged(run.stages)["stage"].astype(int).tolist()
+    conv = _converged(run.stages)
+    st = conv["stage"].astype(int).tolist()
+    phase = dict(zip(st, conv["phase"].astype(str))) if "phase" in conv else {}
     c = run.contacts
     sliding = {s: frozenset() for s in st}
     if len(c):
@@ -274,7 +287,7 @@ def slip_data(run: Run) -> SlipData:
         for pair in now:
             onset.setdefault(pair, s)
         prev = now
-    return SlipData(st, sliding, events, onset)
+    return SlipData(st, sliding, events, onset, phase)
 
 
 # --------------------------------------------------------------------------- the comparison
@@ -289,7 +302,7 @@ class Comparison:
     matched: dict = field(default_factory=dict)     # label -> matched-stage table (ref_*/run_*/abs_*/rel_*)
     onsets: dict = field(default_factory=dict)      # label -> per-pair onset table
     slips: dict = field(default_factory=dict)       # label -> SlipData
-    pre_slip_end: int | None = None                 # reference's first slip onset stage (None: never)
+    pre_slip_end: int | None = None                 # reference's first shear-phase slip onset (None: never)
     warnings: list[str] = field(default_factory=list)
     model_diffs: dict = field(default_factory=dict)  # label -> list of scene differences
     tolerances: dict = field(default_factory=dict)
@@ -462,6 +475,9 @@ def _slip_rows(run_sd: SlipData, ref_sd: SlipData, m: pd.DataFrame, run: Run, re
                      reference_value=rratio[f_ref] if f_ref is not None else np.nan, detail="τoct/p at the first slip"))
     rows.append(dict(part="slip", metric="slip_groups", value=len(g_run), reference_value=len(g_ref),
                      detail=f"stage:size {fmt_groups(g_run)}"))
+    c_run, c_ref = run_sd.consolidation_events(upto), ref_sd.consolidation_events(upto)
+    rows.append(dict(part="slip", metric="consolidation_slip_events", value=c_run, reference_value=c_ref,
+                     detail="slip events during isotropic consolidation (not counted as the first slip)"))
     if self_ref:
         return rows, None, None
     both = f_run is not None and f_ref is not None
@@ -471,6 +487,8 @@ def _slip_rows(run_sd: SlipData, ref_sd: SlipData, m: pd.DataFrame, run: Run, re
     rows.append(dict(part="slip", metric="first_slip_ratio_rel_diff",
                      value=(ratio[f_run] - rratio[f_ref]) / rratio[f_ref] if both and rratio[f_ref] else (0.0 if f_run == f_ref else np.nan),
                      reference_value=rratio[f_ref] if f_ref is not None else np.nan, detail="(run − reference)/reference"))
+    rows.append(dict(part="slip", metric="consolidation_slip_events_diff", value=c_run - c_ref, reference_value=c_ref,
+                     detail="run − reference"))
     n = min(len(g_run), len(g_ref))
     rows.append(dict(part="slip", metric="slip_groups_count_diff", value=len(g_run) - len(g_ref), reference_value=len(g_ref),
                      detail=f"reference {fmt_groups(g_ref)}"))
@@ -568,6 +586,12 @@ def compare_runs(runs: list[Run], reference: Run | None = None, tolerances: dict
     slips = {lab: slip_data(r) for lab, r in zip(labels, runs)}
     ref_sd = slips[labels[ref_i]]
     pre_end = ref_sd.first_slip()
+    n_cons = ref_sd.consolidation_events()
+    if n_cons:
+        first_any = ref_sd.first_slip(shear_only=False)
+        warnings.append(f"reference {labels[ref_i]}: {n_cons} slip event(s) during isotropic consolidation (first at "
+                        f"stage {first_any}); the pre-slip part and the first slip refer to the shear phase "
+                        f"(first shear slip: stage {pre_end})")
     rows, matched, onsets, model_diffs = [], {}, {}, {}
     for i, (lab, r) in enumerate(zip(labels, runs)):
         self_ref = i == ref_i
@@ -687,7 +711,8 @@ def summary_table(c: Comparison) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
-def _md_table(df: pd.DataFrame) -> str:
+def md_table(df: pd.DataFrame) -> str:
+    """A DataFrame as a GitHub-markdown table (floats to 4 significant digits, NaN as —)."""
     def fmt(v):
         if isinstance(v, (float, np.floating)):
             if not np.isfinite(v):
@@ -700,6 +725,9 @@ def _md_table(df: pd.DataFrame) -> str:
     sep = "|" + "|".join("---" for _ in df.columns) + "|"
     body = ["| " + " | ".join(fmt(v) for v in row) + " |" for row in df.itertuples(index=False)]
     return "\n".join([head, sep] + body)
+
+
+_md_table = md_table   # the name gem.verify imports
 
 
 def write_report(comparison: Comparison, out_dir) -> Path:
@@ -741,10 +769,11 @@ def write_report(comparison: Comparison, out_dir) -> Path:
         "run": lab, "engine": r.engine, "version": r.meta.get("engine_version", ""),
         "stages": len(r.stages), "matched with reference": len(c.matched.get(lab, [])) if lab != c.reference_label else "—",
         "end reason": r.meta.get("end_reason", "?"), "directory": str(r.path)} for lab, r in zip(c.labels, c.runs)])
-    L.append(_md_table(runs_tab))
-    L += ["", "## Summary", "", _md_table(summary_table(c)), ""]
-    L.append(f"Pre-slip part: matched stages before the reference's first slip onset "
-             f"({'stage ' + str(c.pre_slip_end) if c.pre_slip_end is not None else 'the reference never slips: whole path'}). "
+    L.append(md_table(runs_tab))
+    L += ["", "## Summary", "", md_table(summary_table(c)), ""]
+    L.append(f"Pre-slip part: matched stages before the reference's first slip onset in the shear phase "
+             f"({'stage ' + str(c.pre_slip_end) if c.pre_slip_end is not None else 'the reference never slips: whole path'}; "
+             "slips during consolidation are counted apart as consolidation_slip_events). "
              "Relative strain differences are absolute differences divided by the reference's max |value| of that "
              f"quantity over the same stages (floored at {SCALE_FLOOR:g} × its largest strain component); that divisor "
              "is the `reference_value` column of metrics.csv.")
@@ -759,7 +788,7 @@ def write_report(comparison: Comparison, out_dir) -> Path:
         L += [f"### {part}", ""]
         tab = mm[["metric", "run", "value", "reference_value", "tolerance", "passed", "detail"]].copy()
         tab["tolerance"] = [f"{b}" if b else "" for b in mm["bound"]]
-        L += [_md_table(tab), ""]
+        L += [md_table(tab), ""]
     used = sorted({k for k in c.metrics["tolerance_key"] if k})
     if used:
         L += ["## Tolerances used", ""]

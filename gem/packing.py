@@ -129,6 +129,7 @@ def to_csv_text(p: Packing) -> str:
 def write_packing(p: Packing, path) -> None:
     """Write atomically (temp file then rename) in the SPEC §4 CSV format, repr-exact floats."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(to_csv_text(p))
     tmp.replace(path)

@@ -71,23 +71,50 @@ def _shear(run, from_consolidation: bool):
     return s
 
 
+MAX_MARKS = 40   # per curve; beyond that only the larger events are marked
+
+
+def _threshold(counts) -> int:
+    """Smallest event size n such that at most MAX_MARKS stages have >= n events."""
+    counts = np.asarray(counts)
+    n = 1
+    while (counts >= n).sum() > MAX_MARKS:
+        n += 1
+    return n
+
+
 def _mark_slips(ax, s, x, y, colour, marker):
+    """○ at stages with slip onsets (area grows with their number); on busy curves only
+    stages with at least n onsets (n chosen so that at most MAX_MARKS are drawn)."""
     if "n_slip_onsets" not in s:
-        return
-    k = s["n_slip_onsets"].to_numpy() > 0
+        return 1
+    cnt = s["n_slip_onsets"].to_numpy()
+    n = _threshold(cnt)
+    k = cnt >= n
     if k.any():
-        ax.scatter(s[x].to_numpy()[k] if isinstance(x, str) else x[k], s[y].to_numpy()[k],
-                   s=12 + 8 * s["n_slip_onsets"].to_numpy()[k], facecolors="none", edgecolors=colour,
-                   marker=marker, linewidths=0.9, zorder=3)
+        ax.scatter(s[x].to_numpy()[k], s[y].to_numpy()[k], s=12 + 8 * np.minimum(cnt[k], 30),
+                   facecolors="none", edgecolors=colour, marker=marker, linewidths=0.9, zorder=3)
+    return n
 
 
 def _mark_losses(ax, s, x, y, colour):
-    """× where the number of loaded contacts drops (contacts opening also kink the curves)."""
+    """× where loaded contacts are lost (contacts opening also kink the curves); on busy
+    curves only the larger losses, as for the slips."""
     if "n_contacts" not in s:
-        return
-    k = np.diff(s["n_contacts"].to_numpy(), prepend=s["n_contacts"].to_numpy()[:1]) < 0
+        return 1
+    nc = s["n_contacts"].to_numpy()
+    lost = -np.diff(nc, prepend=nc[:1])
+    n = _threshold(lost) if (lost > 0).any() else 1
+    k = lost >= max(n, 1)
     if k.any():
         ax.scatter(s[x].to_numpy()[k], s[y].to_numpy()[k], s=18, color=colour, marker="x", linewidths=0.9, zorder=3)
+    return n
+
+
+def _marks_note(n_slip: int, n_lost: int) -> str:
+    a = "○ slip onsets" + (f" ≥ {n_slip}/stage" if n_slip > 1 else "")
+    b = "× contacts lost" + (f" ≥ {n_lost}/stage" if n_lost > 1 else "")
+    return f"({a}, size ∝ number; {b})"
 
 
 def _new(ax, figsize=(6.4, 4.8)):
@@ -101,6 +128,7 @@ def _new(ax, figsize=(6.4, 4.8)):
 def plot_fig3(runs, ax=None, labels=None, from_consolidation: bool = False):
     """Paper Fig. 3: τoct/p against γoct for each run (colour: μσ; line style: engine)."""
     fig, ax = _new(ax)
+    ns = nl = 1
     mus = sorted({m for m in (_mu(r) for r in runs) if m is not None})
     cmap = plt.get_cmap("viridis")
     for i, r in enumerate(runs):
@@ -110,11 +138,11 @@ def plot_fig3(runs, ax=None, labels=None, from_consolidation: bool = False):
         st = _style(r)
         ax.plot(s["gamma_oct"], s["stress_ratio"], ls=st["ls"], color=colour, lw=1.2,
                 label=_label(r, labels[i] if labels else None, with_mu=True))
-        _mark_slips(ax, s, "gamma_oct", "stress_ratio", colour, st["marker"])
-        _mark_losses(ax, s, "gamma_oct", "stress_ratio", colour)
+        ns = max(ns, _mark_slips(ax, s, "gamma_oct", "stress_ratio", colour, st["marker"]))
+        nl = max(nl, _mark_losses(ax, s, "gamma_oct", "stress_ratio", colour))
     ax.set_xlabel(GAMMA_LABEL)
     ax.set_ylabel("τoct / p")
-    ax.set_title("Fig. 3: τoct/p against γoct\n(○ slip onsets, size ∝ contacts; × contacts lost)")
+    ax.set_title("Fig. 3: τoct/p against γoct\n" + _marks_note(ns, nl))
     ax.set_xlim(left=0)
     ax.set_ylim(bottom=0)
     ax.legend(fontsize=7)
@@ -125,16 +153,17 @@ def plot_fig3(runs, ax=None, labels=None, from_consolidation: bool = False):
 def plot_fig4(runs, ax=None, labels=None, from_consolidation: bool = True):
     """Paper Fig. 4: σz against γoct (strain from the end of consolidation by default)."""
     fig, ax = _new(ax)
+    ns = nl = 1
     for i, r in enumerate(runs):
         s = _shear(r, from_consolidation)
         colour = ENGINE_COLOUR.get(r.engine, f"C{i + 3}") if len({x.engine for x in runs}) == len(runs) else f"C{i}"
         st = _style(r)
         ax.plot(s["gamma_oct"], s["sz"], ls=st["ls"], color=colour, lw=1.2, label=_label(r, labels[i] if labels else None))
-        _mark_slips(ax, s, "gamma_oct", "sz", colour, st["marker"])
-        _mark_losses(ax, s, "gamma_oct", "sz", colour)
+        ns = max(ns, _mark_slips(ax, s, "gamma_oct", "sz", colour, st["marker"]))
+        nl = max(nl, _mark_losses(ax, s, "gamma_oct", "sz", colour))
     ax.set_xlabel(GAMMA_LABEL + (" from the isotropic state" if from_consolidation else ""))
     ax.set_ylabel("σz (compression positive)")
-    ax.set_title("Fig. 4: σz against γoct\n(○ slip onsets, size ∝ contacts; × contacts lost)")
+    ax.set_title("Fig. 4: σz against γoct\n" + _marks_note(ns, nl))
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     return fig
@@ -143,6 +172,7 @@ def plot_fig4(runs, ax=None, labels=None, from_consolidation: bool = True):
 def plot_fig5(runs, ax=None, labels=None, from_consolidation: bool = True):
     """Paper Fig. 5: σz against εx, εy, εz (colour: component; line style: engine)."""
     fig, ax = _new(ax)
+    ns = nl = 1
     comp = {"ex": ("εx", "C3"), "ey": ("εy", "C2"), "ez": ("εz", "C0")}
     for i, r in enumerate(runs):
         s = _shear(r, from_consolidation)
@@ -152,12 +182,12 @@ def plot_fig5(runs, ax=None, labels=None, from_consolidation: bool = True):
         name = _label(r, labels[i] if labels else None)
         for c, (lab, colour) in comp.items():
             ax.plot(s[c], s["sz"], ls=st["ls"], color=colour, lw=1.2, label=f"{lab} {name}")
-            _mark_slips(ax, s, c, "sz", colour, st["marker"])
-            _mark_losses(ax, s, c, "sz", colour)
+            ns = max(ns, _mark_slips(ax, s, c, "sz", colour, st["marker"]))
+            nl = max(nl, _mark_losses(ax, s, c, "sz", colour))
     ax.axvline(0.0, color="k", lw=0.5)
     ax.set_xlabel("strain (compression positive)" + (", from the isotropic state" if from_consolidation else ""))
     ax.set_ylabel("σz (compression positive)")
-    ax.set_title("Fig. 5: σz against εx, εy, εz\n(○ slip onsets; × contacts lost)")
+    ax.set_title("Fig. 5: σz against εx, εy, εz\n" + _marks_note(ns, nl))
     ax.legend(fontsize=7, ncol=max(1, len(runs) // 2))
     ax.grid(alpha=0.3)
     return fig

@@ -102,19 +102,32 @@ SCHEMA: dict[str, Any] = {
         "touch_tol": Key(1e-9, float, nonnegative, "pairs closer than (1 + touch_tol)(r1 + r2) count as touching"),
         "max_strain_increment": Key(0.01, float, positive, "a stage whose strain jump exceeds this is a loss of stability"),
         "jump_factor": Key(10.0, float, positive, "a (sub)stage whose converged strain increment is off the tangent prediction by more than this factor is a snap-through, not a quasi-static step"),
+        "rotations": Key("auto", str, one_of("auto", "always"), "auto: rotational DOFs only where tangential springs can carry them (friction > 0 and kt > 0); always: keep them (to measure what modelling more costs)"),
         "rattlers": Key("exclude", str, one_of("exclude"), "internal spheres that cannot be held are taken out of the solve"),
         "timeout_s": Key(1800.0, float, positive, "wall-clock limit of a run"),
     },
     "yade": {
         **_dem_common(0.8),
+        # YADE relaxes a stage in a few hundred steps: checking every 50 steps halves the
+        # steps per stage against 100 at the same accuracy (fcc14 and random141 measured)
+        "check_interval": Key(50, int, positive, "steps between servo updates / checks"),
         "servo_modulus": Key(0.0, float, nonnegative, "servo modulus M (stress/strain); 0 = affine estimate from the packing's touching pairs"),
         "progress_every": Key(50, int, nonnegative, "the script prints a line every N recorded stages (0: never)"),
     },
-    # LIGGGHTS (gem/engines/liggghts.py): "damping" is the damping ratio of the contact
-    # dashpots (gamman/gammat of hooke/stiffness, both directions); LIGGGHTS has no Cundall
-    # local damping, so a fix viscous on the internal spheres damps the slow modes.
+    # LIGGGHTS (gem/engines/liggghts.py): "damping" is the damping ratio of the NORMAL
+    # contact dashpot (gamman of hooke/stiffness; it enters LIGGGHTS' Coulomb cap, hence
+    # 0 by default), "tangential_damping" that of the tangential one (gammat; damps spins).
+    # LIGGGHTS has no Cundall local damping: fix viscous on the internal spheres damps the
+    # slow translational modes.
     "liggghts": {
         **_dem_common(0.0),
+        # measured (fcc14, random141): gain 1 and 20-step checks settle a stage in the
+        # fewest steps (1.5 still converges); one check is one `run` command. Equal masses
+        # (density_scaling) let the polydisperse random141 settle 1.5-2.5x faster.
+        "servo_gain": Key(1.0, float, in_range(0.0, 2.0, lo_open=True), "fraction of the estimated strain correction applied per check"),
+        "check_interval": Key(20, int, positive, "steps between servo updates / checks"),
+        "density_scaling": Key(True, bool, None, "scale masses so every sphere has the same critical step"),
+        "tangential_damping": Key(0.2, float, in_range(0.0, 1.0, hi_open=True), "damping ratio of the tangential contact dashpot (gammat); 'damping' is the normal one (gamman)"),
         "viscous_damping": Key(0.5, float, nonnegative, "fix viscous on internal spheres: gamma = viscous_damping * 2 sqrt(kn m_mean)"),
         "skin": Key(0.5, float, positive, "neighbour skin as a fraction of the smallest radius (finds exactly touching pairs)"),
     },

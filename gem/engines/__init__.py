@@ -31,7 +31,11 @@ def now_iso() -> str:
 
 def base_meta(scene, engine: str, engine_version: str, settings: dict) -> dict:
     """The part of meta.json every engine writes (SPEC §4)."""
+    import hashlib
+
     return {
+        "packing_file": scene.packing_path.name,
+        "packing_sha256": hashlib.sha256(scene.packing_path.read_bytes()).hexdigest(),
         "engine": engine,
         "engine_version": engine_version,
         "workbench_version": WORKBENCH_VERSION,

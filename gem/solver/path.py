@@ -23,7 +23,7 @@ def models_rotations(scene) -> bool:
     """Rotations carry stiffness only through tangential springs: without friction or kt,
     the rotational DOFs are not modelled at all (no regularisation of a null space)."""
     c = scene.data["contact"]
-    return c["kt"] > 0 and c["friction_deg"] > 0
+    return scene.data["gem"]["rotations"] == "always" or (c["kt"] > 0 and c["friction_deg"] > 0)
 
 
 def build_problem(scene, packing) -> Problem:
