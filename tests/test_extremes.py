@@ -1,0 +1,35 @@
+"""The GEM column of the extremes matrix (issue 7): every row has a clear outcome.
+
+Problem: each row of ``gem.extremes.ROWS`` on GEM. Answer: no cell is a workbench
+failure (no NaN in any output, no traceback); degenerate input exits 2 naming the value;
+barely separated spheres end with "no contact"; 89° friction never slides; every other
+row either converges or reports a loss of stability — never a hang (per-cell time limit).
+"""
+import pytest
+
+from gem import extremes
+
+
+@pytest.fixture(scope="module")
+def column(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("extremes")
+    return {row.name: extremes.run_cell(row, "gem", tmp, timeout_s=300.0) for row in extremes.ROWS}
+
+
+def test_every_cell_has_a_clear_outcome(column):
+    kinds = ("converged:", "loss of stability", "exit 2:")
+    for name, cell in column.items():
+        assert cell.ok, f"{name}: {cell.outcome}"
+        assert cell.outcome.startswith(kinds), f"{name}: {cell.outcome}"
+
+
+def test_degenerate_input_is_exit_2(column):
+    assert column["coincident centres"].outcome.startswith("exit 2:") and "coincident centres" in column["coincident centres"].outcome
+    assert "radius must be > 0" in column["zero radius"].outcome
+
+
+def test_specific_outcomes(column):
+    assert "no contact" in column["barely separated"].outcome
+    assert column["friction 89°"].outcome.startswith("converged:") and "0 slip onsets" in column["friction 89°"].outcome
+    assert column["past the peak"].outcome.startswith("loss of stability at")
+    assert column["friction 0°"].outcome.startswith("loss of stability before stage 1")
