@@ -85,6 +85,15 @@ def cmd_compare(args) -> int:
     return compare.main(args)
 
 
+def cmd_tradeoff(args) -> int:
+    from gem import tradeoff
+
+    argv = list(args.scenes) + ["--engines", args.engines] + (["-o", args.output] if args.output else [])
+    for item in args.set or []:
+        argv += ["--set", item]
+    return tradeoff.main(argv)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="gemwb", description="GEM verification workbench")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -122,6 +131,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", default=None)
     p.add_argument("--tolerances", default=None)
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("tradeoff", help="speed against accuracy: sweep settings per engine")
+    p.add_argument("scenes", nargs="*")
+    p.add_argument("--engines", default="gem,yade,liggghts")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    p.add_argument("-o", "--output", default=None)
+    p.set_defaults(func=cmd_tradeoff)
     return ap
 
 
