@@ -80,9 +80,13 @@ def assemble(scene, raw: RawRun, packing) -> tuple[pd.DataFrame, pd.DataFrame, d
     previous: set = set()
     worst_check = 0.0
     conv = raw.stages[raw.stages["converged"] == 1]
+    # one pass over the tables, not one filter per stage (random141: 2000 stages)
+    contacts_by_stage = dict(tuple(raw.contacts.groupby("stage", sort=False)))
+    positions_by_stage = dict(tuple(raw.positions.groupby("stage", sort=False)))
+    empty = raw.contacts.iloc[:0]
     for row in conv.itertuples(index=False):
-        c = raw.contacts[raw.contacts["stage"] == row.stage]
-        pos = raw.positions[raw.positions["stage"] == row.stage].sort_values("id")
+        c = contacts_by_stage.get(row.stage, empty)
+        pos = positions_by_stage[row.stage].sort_values("id")
         xyz = pos[["x", "y", "z"]].to_numpy()
         i1, i2 = c["id1"].to_numpy(int), c["id2"].to_numpy(int)
         table = records.contact_table(row.stage, i1, i2, c[["fx", "fy", "fz"]].to_numpy(),
@@ -143,6 +147,13 @@ def run_dem(scene, adapter, out_dir: Path, *, progress: bool | None = None) -> P
         meta.update(end_reason=raw.end_reason, end_detail=raw.end_detail, exit_status=0,
                     end_time=now_iso(), wall_s=wall, script=script.name, log=LOG_NAME)
         # the script, the data it reads and the log; raw per-stage tables are superseded
-        # by stages.csv / contacts.csv.gz and stay out of the run dir (size)
+        # by stages.csv / contacts.csv.gz and stay out of the run dir (size). Long logs
+        # (LIGGGHTS prints a few lines per `run`: ~6 MB for random141) are kept gzipped.
         files = {p.name: p for p in work.iterdir() if p.is_file()}
+        if log.stat().st_size > 1_000_000:
+            import gzip
+
+            files.pop(LOG_NAME)
+            files[LOG_NAME + ".gz"] = gzip.compress(log.read_bytes(), mtime=0)
+            meta["log"] = LOG_NAME + ".gz"
         return write_run(out_dir, stages, contacts, meta, files)

@@ -3,22 +3,30 @@
 Translation only. The model and the stage protocol live in the deck template
 ``templates/liggghts_deck.in`` (SPEC §2: ``hooke/stiffness`` + ``tangential history``
 with constant kn/kt from ``fix property/global``, boundary spheres by ``fix move
-variable``, internal spheres ``nve/sphere``, contact dashpots + ``fix viscous``, the
-stress servo and stage loop in LIGGGHTS' own input language). This module fills the
-template's ``@@KEY@@`` fields from a :class:`gem.scene.Scene`, writes the data the deck
-reads beside it (``packing.data``, ``targets_s{x,y,z}.txt``, ``stage_table.csv``) and turns
-the deck's raw outputs (``raw/``) into the neutral :class:`gem.engines.dem.RawRun` tables.
+variable``, internal spheres ``nve/sphere``, dashpots + ``fix viscous``, the stress servo
+and stage loop in LIGGGHTS' own input language). This module fills the template's
+``@@KEY@@`` fields from a :class:`gem.scene.Scene`, writes the data the deck reads beside
+it (``packing.data``, ``targets_s{x,y,z}.txt``; ``stage_table.csv`` and ``export.json``
+for :func:`parse`) and turns the deck's raw outputs (``raw/``) into the neutral
+:class:`gem.engines.dem.RawRun` tables.
 
 Conventions translated here (and tested in tests/test_liggghts.py):
 
 * LIGGGHTS atom id = packing id + 1 (atom ids start at 1); type 1 = boundary, 2 = internal.
 * ``compute pair/gran/local pos id force force_normal force_tangential history delta``
   always yields the 22 columns ``x1 y1 z1 x2 y2 z2 id1 id2 periodic fx fy fz fnx fny fnz
-  ftx fty ftz shx shy shz delta`` (fixed order whatever the keyword order), and the
-  force is the force ON id1. The contract wants the force BY id1 ON id2: its negative.
-  Rows are re-ordered so that id1 < id2.
+  ftx fty ftz shx shy shz delta`` (fixed order whatever the keyword order; LIGGGHTS picks
+  which atom is id1), and the force is the force ON id1. The contract wants the force BY
+  id1 ON id2: its negative. Rows are re-ordered so that id1 < id2.
 * Numbers: every float the deck writes uses ``%.17g`` (dumps) or ``$(...)`` immediate
   evaluation (20 significant digits); ``${name}`` would round to 15 digits.
+* Damping (settings ``damping``, ``tangential_damping``, ``viscous_damping``): the normal
+  dashpot is part of LIGGGHTS' Coulomb cap, so it is off by default; the tangential
+  dashpot (not in the cap; damps spins) and ``fix viscous`` (translations) do the work.
+  A stage is recorded when stress error, unbalanced-force ratio and dashpot-force ratio
+  are within tolerance; the state is then quenched (velocities and spins set to zero,
+  forces re-evaluated) so the recorded contact forces are the springs alone, sliding
+  contacts exactly at the cap.
 """
 from __future__ import annotations
 
@@ -59,26 +67,8 @@ STAGE_COLUMNS = ["stage", "phase", "target_sx", "target_sy", "target_sz", "ex", 
 CONTACT_COLUMNS = ["stage", "id1", "id2", "fx", "fy", "fz", "nx", "ny", "nz", "fn", "ft", "overlap"]
 POSITION_COLUMNS = ["stage", "id", "x", "y", "z"]
 RAW_STAGE_COLUMNS = ["stage", "target_sx", "target_sy", "target_sz", "ex", "ey", "ez",
-                     "sx", "sy", "sz", "steps", "unbalanced", "dashpot_ratio", "converged", "step"]
-
-# Settings the deck needs. The scene's [liggghts] table (gem/scene.py) carries them with
-# explicit defaults; these values only fill keys a scene schema does not (yet) have.
-SETTING_DEFAULTS = {
-    "damping": 0.3,            # contact dashpot damping ratio (normal and tangential)
-    "viscous_damping": 0.5,    # fix viscous, as a ratio of 2*sqrt(kn*m)
-    "timestep_factor": 0.2,
-    "unbalanced_tol": 1e-4,
-    "stress_tol": 1e-4,
-    "servo_gain": 0.5,
-    "check_interval": 100,
-    "max_steps_per_stage": 200000,
-    "max_strain": 0.2,
-    "density": 2.65,
-    "density_scaling": True,
-    "skin": 0.5,               # neighbour skin, fraction of the smallest radius
-    "timeout_s": 3600.0,
-}
-
+                     "sx", "sy", "sz", "steps", "unbalanced", "dashpot_ratio", "converged", "step",
+                     "unbalanced_at_rest"]
 
 def available() -> bool:
     return shutil.which(BINARY) is not None
@@ -103,10 +93,15 @@ def command(script: Path) -> list[str]:
     """argv to run the deck (cwd = script.parent).
 
     The screen output goes to stdout, so that the harness' log (dem.LOG_NAME) holds
-    everything LIGGGHTS says, ``ERROR:`` lines included; ``-log none`` avoids writing
-    it twice. By hand: ``liggghts -in in.gem -echo none -nocite -log log.liggghts -screen none``.
+    everything LIGGGHTS says; ``-log none`` avoids writing it twice. stdout is made
+    line-buffered (coreutils ``stdbuf``): LIGGGHTS reports many errors through
+    MPI_Abort, which kills the process before a block-buffered stdout (or its own log
+    file) is flushed, and the ``ERROR ...`` line would be lost. By hand:
+    ``liggghts -in in.gem -echo none -nocite -log log.liggghts -screen none``.
     """
-    return [BINARY, "-in", Path(script).name, "-echo", "none", "-nocite", "-log", "none"]
+    argv = [BINARY, "-in", Path(script).name, "-echo", "none", "-nocite", "-log", "none"]
+    stdbuf = shutil.which("stdbuf")
+    return [stdbuf, "-oL", "-eL"] + argv if stdbuf else argv
 
 
 def manual_command(script: Path) -> list[str]:
@@ -116,9 +111,8 @@ def manual_command(script: Path) -> list[str]:
 # --------------------------------------------------------------------------- export
 
 def settings_of(scene) -> dict:
-    s = dict(SETTING_DEFAULTS)
-    s.update(scene.data.get(NAME, {}))
-    return s
+    """The scene's [liggghts] table (gem/scene.py declares every key and its default)."""
+    return dict(scene.data[NAME])
 
 
 def _g(v) -> str:
@@ -154,9 +148,10 @@ def derived_numbers(packing, contact: dict, settings: dict, p0: float) -> dict:
     # I = 0.4 m r^2, and the dashpots)
     dt_crit = math.sqrt(m_min / max(kn, kt))
     dt = float(settings["timestep_factor"]) * dt_crit
-    zeta = float(settings["damping"])
-    gamman = 2.0 * zeta * math.sqrt(kn / meff_ref)       # 1/s, LIGGGHTS multiplies by meff
-    gammat = 2.0 * zeta * math.sqrt(kt / meff_ref) if kt > 0 else 0.0
+    zeta_n = float(settings["damping"])
+    zeta_t = float(settings["tangential_damping"])
+    gamman = 2.0 * zeta_n * math.sqrt(kn / meff_ref)       # 1/s, LIGGGHTS multiplies by meff
+    gammat = 2.0 * zeta_t * math.sqrt(kt / meff_ref) if kt > 0 else 0.0
     m_mean = float(mass.mean())
     gamma_visc = float(settings["viscous_damping"]) * 2.0 * math.sqrt(kn * m_mean)   # force/velocity
     # largest dashpot coefficient a sphere sees: normal dashpot at a relative speed of
@@ -246,6 +241,11 @@ def export(scene, out_dir: Path, *, strain_stages=None, strain_step: float = 2e-
             old.unlink()
     packing = read_packing(scene.packing_path)
     settings = settings_of(scene)
+    if not settings["max_strain"] < 1.0:
+        from gem.errors import BadInput
+
+        raise BadInput("must be < 1 (a boundary strain of 1 collapses the cell; the deck's volume would vanish)",
+                       file=scene.source, key=f"{NAME}.max_strain", value=settings["max_strain"])
     contact = scene.data["contact"]
     load = scene.data["loading"]
     p0 = float(load["p0"])
@@ -287,7 +287,7 @@ def export(scene, out_dir: Path, *, strain_stages=None, strain_step: float = 2e-
         f"#   masses {d['mass_min']!r} .. {d['mass_max']!r} "
         f"({'density scaled: every sphere has the mean sphere mass' if settings['density_scaling'] else 'uniform density'})",
         f"#   dt_crit = sqrt(m_min / max(kn, kt)) = {d['dt_crit']!r};  dt = timestep_factor * dt_crit = {d['dt']!r}",
-        f"#   gamman = 2 damping sqrt(kn / meff) = {d['gamman']!r} 1/s, gammat = 2 damping sqrt(kt / meff) = {d['gammat']!r} 1/s"
+        f"#   gamman = 2 damping sqrt(kn / meff) = {d['gamman']!r} 1/s, gammat = 2 tangential_damping sqrt(kt / meff) = {d['gammat']!r} 1/s"
         f"  (meff = m_min / 2)",
         f"#   fix viscous gamma = viscous_damping * 2 sqrt(kn m_mean) = {d['gamma_viscous']!r}",
         f"#   dashpot coefficient for the settling test = {d['dashpot_coef']!r}",
@@ -362,11 +362,18 @@ def export(scene, out_dir: Path, *, strain_stages=None, strain_step: float = 2e-
 # --------------------------------------------------------------------------- parse
 
 def _blocks(path: Path):
-    """LAMMPS dump blocks: yields (timestep, header columns, ndarray rows)."""
+    """LAMMPS dump blocks: yields (timestep, header columns, ndarray rows).
+
+    All data lines are parsed in one go by pandas' C reader (round-trip exact for the
+    ``%.17g`` numbers), then split into blocks.
+    """
+    import io
+
     if not path.is_file():
         return
     lines = path.read_text().splitlines()
     i, n = 0, len(lines)
+    heads, body = [], []
     while i < n:
         if not lines[i].startswith("ITEM: TIMESTEP"):
             i += 1
@@ -377,14 +384,26 @@ def _blocks(path: Path):
         while not lines[j].startswith("ITEM: ATOMS") and not lines[j].startswith("ITEM: ENTRIES"):
             j += 1
         cols = lines[j].split()[2:]
-        body = lines[j + 1:j + 1 + count]
-        arr = np.array([[float(v) for v in ln.split()] for ln in body], float).reshape(count, len(cols))
-        yield step, cols, arr
+        heads.append((step, cols, count))
+        body.extend(lines[j + 1:j + 1 + count])
         i = j + 1 + count
+    if not heads:
+        return
+    ncol = len(heads[0][1])
+    if body:
+        arr = pd.read_csv(io.StringIO("\n".join(body)), sep=r"\s+", header=None, dtype=float).to_numpy()
+    else:
+        arr = np.zeros((0, ncol))
+    if arr.shape[1] != ncol or any(len(h[1]) != ncol for h in heads):
+        raise ValueError(f"{path.name}: inconsistent number of columns")
+    start = 0
+    for step, cols, count in heads:
+        yield step, cols, arr[start:start + count]
+        start += count
 
 
-def contacts_from_local(arr: np.ndarray) -> pd.DataFrame:
-    """pair/gran/local rows (LOCAL_COLUMNS) -> contract contacts (no stage column).
+def contacts_from_local(arr: np.ndarray, stage=None) -> pd.DataFrame:
+    """pair/gran/local rows (LOCAL_COLUMNS) -> contract contacts (``stage`` column if given).
 
     Force BY id1 ON id2 = -(force on id1); normal id1 -> id2; rows with id1 < id2.
     """
@@ -405,25 +424,54 @@ def contacts_from_local(arr: np.ndarray) -> pd.DataFrame:
     n = l / np.where(dist > 0, dist, 1.0)[:, None]
     fn = np.einsum("ci,ci->c", f, n)
     ft = np.linalg.norm(f - fn[:, None] * n, axis=1)
-    out = pd.DataFrame({"id1": id1s, "id2": id2s, "fx": f[:, 0], "fy": f[:, 1], "fz": f[:, 2],
-                        "nx": n[:, 0], "ny": n[:, 1], "nz": n[:, 2], "fn": fn, "ft": ft,
-                        "overlap": a[:, 21]})
-    return out.sort_values(["id1", "id2"], kind="stable").reset_index(drop=True)
+    cols = {"id1": id1s, "id2": id2s, "fx": f[:, 0], "fy": f[:, 1], "fz": f[:, 2],
+            "nx": n[:, 0], "ny": n[:, 1], "nz": n[:, 2], "fn": fn, "ft": ft, "overlap": a[:, 21]}
+    keys = ["id1", "id2"]
+    if stage is not None:
+        cols = {"stage": np.asarray(stage, int), **cols}
+        keys = ["stage"] + keys
+    out = pd.DataFrame(cols)
+    return out.sort_values(keys, kind="stable").reset_index(drop=True)
 
 
-def _loop_times(log_text: str) -> dict:
-    """Cumulative LIGGGHTS loop time at each 'GEMSTAGE_DONE k' / end marker."""
-    out, total = {}, 0.0
+_STAMP = re.compile(r"(?:Setting up run at|finish time) (\w{3} \w{3} +\d+ \d\d:\d\d:\d\d \d{4})")
+
+
+def _stage_wall_times(log_text: str) -> tuple[dict, dict]:
+    """Cumulative wall time at each 'GEMSTAGE_DONE k' marker, from the deck's log.
+
+    LIGGGHTS has no wall clock a deck can read. Its log has the time spent inside each
+    ``run`` ("Loop time of ...", microseconds) and wall-clock stamps with 1 s resolution
+    ("Setting up run at ...", "finish time ..."). The cumulative loop time is scaled by
+    (wall-clock span / total loop time) when the span is longer, which attributes the
+    deck's per-check overhead in proportion to the stepping.
+    """
+    marks, loop = {}, 0.0
+    stamps = []
     for line in log_text.splitlines():
         if line.startswith("Loop time of "):
             try:
-                total += float(line.split()[3])
+                loop += float(line.split()[3])
             except (IndexError, ValueError):
                 pass
         elif line.startswith("GEMSTAGE_DONE "):
-            out[int(line.split()[1])] = total
-    out["end"] = total
-    return out
+            marks[int(line.split()[1])] = loop
+        m = _STAMP.search(line) if ("finish time" in line or line.startswith("Setting up run")) else None
+        if m:
+            stamps.append(m.group(1))
+    span = 0.0
+    if len(stamps) >= 2:
+        fmt = "%a %b %d %H:%M:%S %Y"
+        try:
+            t0 = _dt.datetime.strptime(" ".join(stamps[0].split()), fmt)
+            t1 = _dt.datetime.strptime(" ".join(stamps[-1].split()), fmt)
+            span = (t1 - t0).total_seconds()
+        except ValueError:
+            span = 0.0
+    scale = span / loop if loop > 0 and span > loop else 1.0
+    out = {k: v * scale for k, v in marks.items()}
+    out["end"] = loop * scale
+    return out, {"loop_time_s": loop, "log_wall_span_s": span, "wall_scale": scale}
 
 
 def parse(work_dir: Path):
@@ -449,15 +497,15 @@ def parse(work_dir: Path):
     if reason == "running":
         raise EngineError("the LIGGGHTS deck stopped inside its stage loop (end_reason.txt still says 'running')",
                           "\n".join(log_text.splitlines()[-30:]))
-    table = pd.read_csv(work / TABLE_NAME, float_precision="round_trip")
-    rs = pd.read_csv(raw / "stages_raw.txt", sep=r"\s+", float_precision="round_trip")
+    table = pd.read_csv(work / TABLE_NAME)
+    rs = pd.read_csv(raw / "stages_raw.txt", sep=r"\s+")
     missing = [c for c in RAW_STAGE_COLUMNS if c not in rs.columns]
     if missing:
         raise EngineError(f"stages_raw.txt: missing columns {missing}")
     for c in ("stage", "steps", "converged", "step"):
         rs[c] = np.rint(rs[c].astype(float)).astype(int)
     phase = dict(zip(table["stage"].astype(int), table["phase"].astype(str)))
-    loop = _loop_times(log_text)
+    loop, timing = _stage_wall_times(log_text)
     stages = rs.copy()
     stages["phase"] = [phase.get(int(k), "?") for k in stages["stage"]]
     stages["wall_s"] = [loop.get(int(k), loop["end"]) if c == 1 else loop["end"]
@@ -466,29 +514,45 @@ def parse(work_dir: Path):
         raise EngineError("LIGGGHTS output: a non-converged stage before the last row")
 
     step_to_stage = {int(s): int(k) for s, k, c in zip(rs["step"], rs["stage"], rs["converged"]) if c == 1}
-    ctabs, ptabs = [], []
+    carr, cst, parr, pst = [], [], [], []
     for step, cols, arr in _blocks(raw / "contacts.dump"):
         if len(cols) != len(LOCAL_COLUMNS):
             raise EngineError(f"contacts.dump: {len(cols)} columns, expected {len(LOCAL_COLUMNS)}")
-        if step not in step_to_stage:
-            continue
-        c = contacts_from_local(arr)
-        c.insert(0, "stage", step_to_stage[step])
-        ctabs.append(c)
+        if step in step_to_stage:
+            carr.append(arr)
+            cst.append(np.full(len(arr), step_to_stage[step], dtype=int))
     for step, cols, arr in _blocks(raw / "positions.dump"):
-        if step not in step_to_stage:
-            continue
-        p = pd.DataFrame(arr, columns=cols)
-        p = pd.DataFrame({"stage": step_to_stage[step], "id": np.rint(p["id"]).astype(int) - 1,
-                          "x": p["x"], "y": p["y"], "z": p["z"]}).sort_values("id")
-        ptabs.append(p)
-    contacts = pd.concat(ctabs, ignore_index=True) if ctabs else pd.DataFrame(columns=CONTACT_COLUMNS)
-    positions = pd.concat(ptabs, ignore_index=True) if ptabs else pd.DataFrame(columns=POSITION_COLUMNS)
+        if cols != ["id", "x", "y", "z"]:
+            raise EngineError(f"positions.dump: columns {cols}, expected id x y z")
+        if step in step_to_stage:
+            parr.append(arr)
+            pst.append(np.full(len(arr), step_to_stage[step], dtype=int))
+    if carr:
+        contacts = contacts_from_local(np.concatenate(carr), stage=np.concatenate(cst))
+    else:
+        contacts = pd.DataFrame(columns=CONTACT_COLUMNS)
+    if parr:
+        p = np.concatenate(parr)
+        positions = pd.DataFrame({"stage": np.concatenate(pst), "id": np.rint(p[:, 0]).astype(int) - 1,
+                                  "x": p[:, 1], "y": p[:, 2], "z": p[:, 3]})
+        positions = positions.sort_values(["stage", "id"], kind="stable").reset_index(drop=True)
+    else:
+        positions = pd.DataFrame(columns=POSITION_COLUMNS)
     recorded = set(step_to_stage.values())
     if set(contacts["stage"].unique()) - recorded or len(set(positions["stage"].unique())) != len(recorded):
         raise EngineError("LIGGGHTS output: dumps and stage table disagree")
 
+    for name, df in (("stages", stages[STAGE_COLUMNS[5:]]), ("contacts", contacts[CONTACT_COLUMNS[3:]]),
+                     ("positions", positions[POSITION_COLUMNS[2:]])):
+        vals = df.to_numpy(dtype=float) if len(df) else np.zeros((0, 1))
+        if not np.isfinite(vals).all():
+            raise EngineError(f"LIGGGHTS wrote non-finite numbers into its {name} output "
+                              "(the dynamics blew up: reduce timestep_factor or the damping)",
+                              "\n".join(log_text.splitlines()[-30:]))
     extra = {"liggghts": _diagnostics(work, stages, contacts, rs)}
+    extra["liggghts"].update(timing)
+    extra["liggghts"]["wall_s_note"] = ("stages wall_s: cumulative LIGGGHTS loop time scaled to the wall-clock span"
+                                        " of its log (1 s stamps)")
     return RawRun(stages=stages[STAGE_COLUMNS].reset_index(drop=True), contacts=contacts[CONTACT_COLUMNS],
                   positions=positions[POSITION_COLUMNS].reset_index(drop=True),
                   end_reason=reason, end_detail=detail, extra_meta=extra)
@@ -507,7 +571,11 @@ def _diagnostics(work: Path, stages, contacts, rs) -> dict:
     else:
         kn = mu = None
     info["steps_total"] = int(rs["steps"].sum())
-    info["dashpot_ratio_max"] = float(rs["dashpot_ratio"].max()) if len(rs) else 0.0
+    conv = rs[rs["converged"] == 1]
+    # at acceptance (before the quench): fastest sphere x largest dashpot coefficient / mean force
+    info["dashpot_ratio_max"] = float(conv["dashpot_ratio"].max()) if len(conv) else 0.0
+    # after the quench: unbalanced-force ratio of the springs alone
+    info["unbalanced_at_rest_max"] = float(conv["unbalanced_at_rest"].max()) if len(conv) else 0.0
     info["contact_detection"] = ("pairs within r1 + r2 + skin are neighbours; a pair is a contact while"
                                  " r1 + r2 - |x2 - x1| > 0 (exactly touching start pairs engage at the first"
                                  " overlap)")
@@ -517,8 +585,8 @@ def _diagnostics(work: Path, stages, contacts, rs) -> dict:
         fn = contacts["fn"].to_numpy()
         ok = spring > 0
         share = np.abs(fn[ok] - spring[ok]) / spring[ok]
-        # the normal force LIGGGHTS caps friction with includes the dashpot part:
-        # |fn_total - kn*overlap| / (kn*overlap) at the recorded states
+        # recorded (quenched) states: fn - kn*overlap must be round-off only (no dashpot
+        # part left); reported as a check
         info["dashpot_share_of_fn_max"] = float(share.max()) if len(share) else 0.0
         info["dashpot_share_of_fn_median"] = float(np.median(share)) if len(share) else 0.0
         if mu:
