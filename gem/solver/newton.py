@@ -149,6 +149,12 @@ def _residuals(prob: Problem, st, R, Q, strain, target):
     return G, force_res, stress_res
 
 
+def _evaluate(prob: Problem, trial, z, target):
+    pos, u, strain, st, F, R, Q = trial(z)
+    G, force_res, stress_res = _residuals(prob, st, R, Q, strain, target)
+    return pos, u, strain, st, F, R, Q, G, max(force_res, stress_res)
+
+
 def jacobian(prob: Problem, pairs, st, strain, target) -> sp.csc_matrix:
     """d[R; G]/dz: −Tᵀ K T on the free rows; Tᵀ K T − target·dW/dε on the stress rows."""
     nf = prob.dofs.n_free
@@ -178,10 +184,11 @@ def solve_stage(prob: Problem, eq: Equilibrium, target: np.ndarray, *, deadline:
         it = 0
         converged = False
         reason = ""
+        evaluated = None
         while True:
-            pos, u, strain, st, F, R, Q = trial(z)
-            G, force_res, stress_res = _residuals(prob, st, R, Q, strain, target)
-            residual = max(force_res, stress_res)
+            if evaluated is None:
+                evaluated = _evaluate(prob, trial, z, target)
+            pos, u, strain, st, F, R, Q, G, residual = evaluated
             if not np.isfinite(residual):
                 reason = "non-finite residual"
                 break
@@ -207,9 +214,18 @@ def solve_stage(prob: Problem, eq: Equilibrium, target: np.ndarray, *, deadline:
             step = np.max(np.abs(dz[:nf])) if nf else 0.0
             if step > 0.25 * r_min:
                 dz *= 0.25 * r_min / step
-            z = z + dz
             if it == 0:
-                predicted = z[nf:] - eq.strain  # the tangent's answer from the last equilibrium
+                predicted = dz[nf:].copy()  # the tangent's answer from the last equilibrium
+            # Backtracking: contacts opening and slips starting make the residual
+            # non-smooth; a full step can overshoot into another stick/slip state and
+            # cycle there. Halve the step until the residual decreases (a few times).
+            alpha = 1.0
+            for _ in range(6):
+                evaluated = _evaluate(prob, trial, z + alpha * dz, target)
+                if evaluated[-1] < residual:
+                    break
+                alpha *= 0.5
+            z = z + alpha * dz
             it += 1
         if not converged:
             return StageResult(False, it, float(residual) if np.isfinite(residual) else 1e300, reason)
