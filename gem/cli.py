@@ -153,6 +153,9 @@ def main(argv=None) -> int:
         if exc.log_tail:
             print("--- log tail ---\n" + exc.log_tail, file=sys.stderr)
         return 1
+    except BrokenPipeError:  # `gemwb check … | head`: the reader left, not an error of ours
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print("gemwb: interrupted; nothing written", file=sys.stderr)
         return 130

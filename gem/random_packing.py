@@ -2,27 +2,48 @@
 
 The paper's coordinates are not published, so we grow our own packing:
 
-1. Diameters uniform in [d_min, d_max], drawn first from ``numpy.random.default_rng(seed)``.
+1. Diameters uniform in [d_min, d_max], the first draw of ``numpy.random.default_rng(seed)``
+   (changed afterwards only for the few rattlers caged below).
 2. Random sequential addition (RSA) of the spheres, without overlap, into a large cube
    (solid fraction ``_PHI_START``): a structureless gas, so no lattice can survive.
-3. Quasi-static compression of the cube (frictionless rigid walls) with a small soft-sphere
-   DEM: linear normal springs, Coulomb-capped incremental tangential springs with
-   coefficient ``generation_friction``, Cundall local damping, and a servo that shrinks the
-   cell (walls and an affine remap of the centres, so the compaction is homogeneous rather
-   than wall-driven) until the walls carry the pressure that makes the mean contact
-   overlap ``_GEN_STRAIN`` of the mean diameter. Friction is the density control: it lets
-   the assembly lock up before it reaches random close packing, as real sand does
-   (μ = 0 gives the densest, frictionless-jammed packing; μ ≳ 0.5 the loosest).
-4. Deflation: the same servo, run backwards, lowers the pressure until the mean overlap is
-   ``overlap_target`` × mean radius. The contact network is kept (the centres move by
-   ~1e-3 r), so the final packing has exactly the contacts of the jammed state, each with
-   a tiny positive overlap: it is a touching, nearly stress-free state.
-5. The 33 spheres nearest the centroid of all centres (Euclidean, ties by id) are
-   ``internal``; the rest ``boundary``.
+3. Jamming: quasi-static compression of the cube (frictionless rigid walls) with a small
+   soft-sphere DEM -- linear normal springs, Coulomb-capped incremental tangential springs
+   with coefficient ``generation_friction``, Cundall local damping, and a servo that
+   shrinks the cell (walls *and* an affine remap of the centres, so the compaction is
+   homogeneous rather than wall-driven) until the walls carry the pressure at which the
+   mean contact overlap is ``_GEN_STRAIN`` of the mean diameter (about the overlap the
+   packing will carry at p0 = 2 with kn = 1000), and the assembly is static.
+   Friction is the density control: it lets the assembly lock up before it reaches random
+   close packing, as sand does. Hull porosity, mean of seeds 1-12 / 1-6: μ = 0: 0.363,
+   μ = 0.1 (default): 0.371, μ = 0.3: 0.383, μ = 0.5: 0.386. The default is the loosest
+   setting at which caging the rattlers stays a minor touch (1-7 spheres resized); at
+   μ = 0.3-0.5 it takes 5-21 and a few seeds keep a rattler.
+4. Deflation by construction: the contact network of the jammed state is kept and the
+   centres are moved (minimum-norm Gauss–Newton on the contact distances) so that each
+   contact's overlap is its jammed overlap scaled down to a mean of ``overlap_target`` ×
+   mean radius (the weakest lifted to a floor of 0.1 of that, so that no contact is
+   ambiguous). Scaled forces of an equilibrated network remain balanced to first order,
+   so the result is a touching, nearly stress-free state with an honest contact network.
+   (Releasing the pressure dynamically instead loses contacts to creep and frees spheres.)
+5. Shell/core split: the ``n_internal`` centres nearest the centroid of all centres in the
+   Chebyshev distance (a cubic core in the cubic cell; ties by id) are ``internal``; the
+   rest ``boundary``.
 
-Generation runs in its own units (kn = 1, unit masses: masses do not affect a static
-equilibrium, equal masses just allow the largest stable time step). The output is
-geometry only; contact forces are recomputed by each engine from the overlaps.
+Rattlers (internal spheres with fewer than 4 contacts or all contact normals in one closed
+hemisphere, see ``find_rattlers``) are unavoidable in a jammed packing of this size range:
+about one sphere in ten (mostly small ones in cages of big ones; more with friction, as a
+sphere resting on 3 contacts is stable with friction but not caged). Between steps 3 and
+4 each would-be internal rattler (among the n_internal + 3 spheres nearest the centre, so
+that the final split cannot pick an unrepaired one) is therefore moved to the point of its cage with the
+most room and resized to fill it (it then touches >= 4 neighbours that enclose it,
+overlaps none and carries no force, so the jammed network is untouched). That is the
+only change to the drawn sizes: a few spheres, all within [d_min, d_max], listed in
+``stats["resized"]``. Moving or resizing them *into* the network (re-jamming) was tried
+and rejected: in frictional packings each repair frees other spheres.
+
+Generation runs in its own units (kn = 1, unit masses: a static state does not depend on
+the masses; equal ones allow the largest stable time step). The output is geometry only:
+each engine recomputes contact forces from the overlaps.
 """
 from __future__ import annotations
 
@@ -37,8 +58,6 @@ _GEN_STRAIN = 1e-3       # mean overlap / mean diameter at the jammed state: sti
                          # the network is that of rigid grains, soft enough for a fast DEM
 _KT_OVER_KN = 0.7        # as in the paper's random test (kt/kn = 700/1000)
 _DT = 0.15               # time step in units of sqrt(m/kn); critical is ~0.3 at Z ~ 12
-_INTEGRATOR = "cundall"
-_DT_MAX = 0.25
 _DAMPING = 0.7           # Cundall local damping: the usual quasi-static choice
 _MAX_STRAIN_STEP = 1e-4  # largest cell strain per step: collisions then penetrate < _GEN_STRAIN
 _SERVO_GAIN = 0.02       # fraction of the overlap scale the servo corrects per step
@@ -47,11 +66,16 @@ _UNBALANCED_TOL = 1e-4   # mean |net force| / mean contact force for "static"
 _SKIN = 0.05             # Verlet skin, in units of the mean radius
 _MAX_STEPS = 60000       # hard cap per phase (never a hang)
 _OVERLAP_FLOOR = 0.1     # least contact overlap, as a fraction of the mean target overlap
-_REPAIR_ROUNDS = 8       # rattler repair passes (each: grow the loose ones, re-equilibrate)
-_REPAIR_MIN_GROWTH = 0.02  # least relative growth per pass, so a pass always makes progress
+_SPLIT_BUFFER = 3        # cage the n_internal+3 nearest: the final split cannot pick a loose one
+_TOUCH_TOL = 1e-9        # gap/(ri+rj) below which a pair touches (a fitted sphere's contacts)
+_CAGE_MARGIN = 1e-3      # cage margin demanded when repairing: survives the deflation's moves
 
-SHELL_CORE_RULE = ("internal = the n_internal spheres whose centres are nearest (Euclidean) "
-                   "to the centroid of all centres, ties broken by smaller id; the rest boundary")
+SHELL_CORE_RULE = ("internal = the n_internal spheres whose centres are nearest to the centroid c of "
+                   "all centres in the Chebyshev distance max_k |x_k - c_k| (a cubic core, like the "
+                   "cell), ties broken by smaller id; the rest boundary")
+
+RATTLER_RULE = ("internal sphere with fewer than 4 contacts (overlap > 0), or whose unit contact normals "
+                "all lie in one closed hemisphere (the origin is not strictly inside their convex hull)")
 
 
 # --- contacts and rattlers --------------------------------------------------------------
@@ -127,9 +151,16 @@ def find_rattlers(pos, radius, boundary, overlap_tol: float = 0.0, min_margin: f
 
 
 def shell_core_split(pos, n_internal: int) -> np.ndarray:
-    """``boundary`` mask: all but the n_internal centres nearest the centroid (ties by id)."""
+    """``boundary`` mask: all but the n_internal centres nearest the centroid (ties by id).
+
+    Nearest in the Chebyshev (max-coordinate) distance |x - c|_inf, c the centroid of all
+    centres: the core is then a cube like the cell, so the shell around it is equally
+    thick on every side (about one layer). A Euclidean ball core would reach within one
+    radius of the cell's faces -- internal spheres with no shell sphere beyond them --
+    while the corners got three layers.
+    """
     pos = np.asarray(pos, float)
-    dist = np.linalg.norm(pos - pos.mean(axis=0), axis=1)
+    dist = np.max(np.abs(pos - pos.mean(axis=0)), axis=1)
     order = np.lexsort((np.arange(len(pos)), dist))  # by distance, then id
     boundary = np.ones(len(pos), bool)
     boundary[order[:n_internal]] = False
@@ -186,7 +217,6 @@ class _Dem:
         self.keys = np.zeros(0, np.int64)
         self.ft = np.zeros((3, 0))
         self.steps = 0
-        self.dt, self.fire_a, self.fire_pos = _DT, 0.1, 0
         self.set_radius(radius)
 
     def set_radius(self, radius):
@@ -231,8 +261,9 @@ class _Dem:
         u = np.max(np.abs(self.x - s * self.x_ref)) * math.sqrt(3.0)
         return 2.0 * u + abs(1.0 - s) * (2.0 * self.r.max() + self.skin) >= self.skin
 
-    def forces(self, update=True):
-        """Net forces and torques (3, n); updates the tangential springs unless update=False."""
+    def forces(self):
+        """Net forces and torques (3, n), contact data and wall pressure; advances the
+        tangential springs by one step of relative motion."""
         x, I, J = self.x, self.I, self.J
         dx = x.take(J, axis=1) - x.take(I, axis=1)
         dist = np.sqrt((dx * dx).sum(axis=0))
@@ -247,13 +278,12 @@ class _Dem:
         # ft is the tangential force on I (I is dragged along by J's relative motion);
         # projecting the old one onto the new tangent plane follows the rotating contact
         # (the |ft| lost per step is second order in the rotation: irrelevant here)
-        ft = self.ft + (self.kt * self.dt) * vrel
+        ft = self.ft + (self.kt * _DT) * vrel
         ft -= (ft * nrm).sum(axis=0) * nrm
         cap = self.mu * fn
         mag = np.sqrt((ft * ft).sum(axis=0))
         ft *= np.where(mag > cap, cap / np.where(mag > 0, mag, 1.0), 1.0)  # Coulomb (0 if open)
-        if update:
-            self.ft = ft
+        self.ft = ft
         f = ft - fn * nrm  # force on I
         F = np.bincount(self.scatter, np.concatenate([f, -f], axis=1).ravel(), 3 * self.n).reshape(3, -1)
         t = _cross(nrm, ft)  # torque (ri n) × ft on I and (-rj n) × (-ft) on J
@@ -267,40 +297,16 @@ class _Dem:
         p_wall = wall_force / (24.0 * self.h * self.h)  # 6 walls of area (2h)^2
         return F, T, fn, c, p_wall, wall_force
 
-    def _fire_step(self, F, T):
-        """FIRE (Bitzek et al. 2006): steer the velocity along the force, stop on uphill."""
-        dt = self.dt
-        self.v += F * dt
-        self.w += T * (self.inv_inertia * dt)
-        power = float((F * self.v).sum() + (T * self.w).sum())
-        if power > 0:
-            vn = math.sqrt(float((self.v * self.v).sum() + (self.w * self.w).sum()))
-            fnorm = math.sqrt(float((F * F).sum() + (T * T).sum()))
-            if fnorm > 0:
-                a = self.fire_a
-                self.v = (1 - a) * self.v + (a * vn / fnorm) * F
-                self.w = (1 - a) * self.w + (a * vn / fnorm) * T
-            self.fire_pos += 1
-            if self.fire_pos > 5:
-                self.dt = min(dt * 1.1, _DT_MAX)
-                self.fire_a *= 0.99
-        else:
-            self.v[:] = 0.0
-            self.w[:] = 0.0
-            self.dt = dt * 0.5
-            self.fire_a = 0.1
-            self.fire_pos = 0
-        self.x += self.v * self.dt
-
-    def run(self, p_target, strain_scale, tol, max_steps=_MAX_STEPS, min_steps=200):
+    def run(self, p_target, strain_scale, tol, max_steps=_MAX_STEPS, min_steps=200, servo=True):
         """Servo the cell to wall pressure ``p_target`` and relax until static.
 
         Per step the cell strain is gain * overlap scale * ln(p_target/p), capped: the
         log makes compression and deflation symmetric, and the overlap scale
         (strain_scale * max(1, p/p_target), proportional to the current mean overlap)
         makes each correction a fixed fraction of the overlaps, whatever their size. A
-        dead band stops the servo near the target so the assembly can settle.
-        Static: mean |net force| < tol * mean contact force. Returns True if reached.
+        dead band stops the servo near the target so the assembly can settle; with
+        ``servo=False`` the cell is held. Static: mean |net force| < tol * mean contact
+        force (checked every 50 steps). Returns True if reached within max_steps.
         """
         for k in range(max_steps):
             if self._list_stale():
@@ -310,17 +316,17 @@ class _Dem:
                 nc = int(c.sum())
                 mean_f = (fn.sum() + wall_force) / max(nc, 1)
                 unbal = np.sqrt((F * F).sum(axis=0)).mean() / mean_f if mean_f > 0 else math.inf
-                if abs(math.log(max(p, 1e-300) / p_target)) < 2 * _DEADBAND and unbal < tol:
+                if unbal < tol and (not servo or abs(math.log(max(p, 1e-300) / p_target)) < 2 * _DEADBAND):
                     return True
-            if _INTEGRATOR == "fire":
-                self._fire_step(F, T)
-            else:
-                # Cundall local damping: oppose each velocity component with a share of |F|
-                F -= _DAMPING * np.abs(F) * np.sign(self.v)
-                T -= _DAMPING * np.abs(T) * np.sign(self.w)
-                self.v += F * _DT
-                self.w += T * (self.inv_inertia * _DT)
-                self.x += self.v * _DT
+            # Cundall local damping: oppose each velocity component with a share of |F|
+            F -= _DAMPING * np.abs(F) * np.sign(self.v)
+            T -= _DAMPING * np.abs(T) * np.sign(self.w)
+            self.v += F * _DT
+            self.w += T * (self.inv_inertia * _DT)
+            self.x += self.v * _DT
+            self.steps += 1
+            if not servo:
+                continue
             # servo: homogeneous (affine) strain of centres and walls together
             lnr = math.log(p_target / p) if p > 0 else math.inf
             if lnr > 1.0:  # far below the target (a gas): compress at the full rate
@@ -333,7 +339,6 @@ class _Dem:
             if d_eps:
                 self.x *= 1.0 - d_eps
                 self.h *= 1.0 - d_eps
-            self.steps += 1
         return False
 
 
@@ -346,7 +351,117 @@ def _cross(a, b):
     return out
 
 
-def _deflate(pos, radius, pairs, overlap, target, gap, max_iter=20):
+def _min_norm_in_hull(g):
+    """Point of the convex hull of the rows of g (at most a few) nearest the origin.
+
+    Exhaustive over the faces (subsets of 1 to 3 rows, in a fixed order): the nearest
+    point of each face's affine hull, kept if its barycentric weights are >= 0. Returns
+    (point, inside) with inside True when the origin is in the hull itself (then the
+    point is the origin). Small and branch-free enough to be exactly reproducible.
+    """
+    from itertools import combinations
+
+    m = len(g)
+    if m >= 4:
+        try:
+            hull = ConvexHull(g)
+            if np.all(hull.equations[:, 3] < 0):
+                return np.zeros(3), True
+        except QhullError:
+            pass
+    best, best_n = None, math.inf
+    for k in (1, 2, 3):
+        for sub in combinations(range(m), k):
+            q = g[list(sub)]
+            if k == 1:
+                lam = np.ones(1)
+            else:
+                # minimise |sum lam q|^2 with sum lam = 1 (KKT system of size k+1)
+                a = np.zeros((k + 1, k + 1))
+                a[:k, :k] = q @ q.T
+                a[:k, k] = 1.0
+                a[k, :k] = 1.0
+                rhs = np.zeros(k + 1)
+                rhs[k] = 1.0
+                try:
+                    lam = np.linalg.solve(a, rhs)[:k]
+                except np.linalg.LinAlgError:
+                    continue
+                if np.any(lam < -1e-12):
+                    continue
+            w = lam @ q
+            nw = float(np.sqrt(w @ w))
+            if nw < best_n - 1e-15:
+                best, best_n = w, nw
+    return best, False
+
+
+def _fit_in_cage(x, radius, i, k=24, max_iter=200):
+    """Largest sphere that fits in the cage around sphere i: centre and radius.
+
+    Maximises the clearance t(p) = min_j (|p - x_j| - r_j) over the k nearest other
+    spheres, starting from x_i: steepest ascent of the min (direction = the point of the
+    convex hull of the active gradients nearest the origin, step = to the next
+    linearised breakpoint), then Newton on the 4 active equalities. At the maximum the
+    touching neighbours enclose p (otherwise moving away from all of them would raise
+    t), so a sphere of radius t at p touches >= 4 neighbours with normals in no
+    hemisphere and overlaps none: it is caged and carries no force, so the rest of the
+    network is unaffected. Hand-written (numpy only) so that the result does not depend
+    on BLAS threading, as a library optimiser's does.
+    """
+    others = np.flatnonzero(np.arange(len(radius)) != i)
+    gaps = np.linalg.norm(x[others] - x[i], axis=1) - radius[others]
+    nb = others[np.argsort(gaps, kind="stable")[:k]]
+    xn, rn = x[nb], radius[nb]
+    p = x[i].copy()
+    tol = 1e-12 * radius.mean()
+    for _ in range(max_iter):
+        d = p - xn
+        dist = np.sqrt((d * d).sum(axis=1))
+        c = dist - rn
+        t = c.min()
+        grad = d / dist[:, None]
+        act = np.flatnonzero(c - t <= 1e-9 * radius.mean())
+        w, inside = _min_norm_in_hull(grad[act])
+        if inside:
+            break
+        v = float(np.sqrt(w @ w))
+        if v < 1e-12:
+            break
+        u = w / v
+        slope = grad @ u
+        cand = (slope < v - 1e-12) & (c - t > 1e-9 * radius.mean())
+        if not np.any(cand):
+            break
+        step = float(np.min((c[cand] - t) / (v - slope[cand])))
+        p = p + step * u
+        if step < tol:
+            break
+    # Newton polish on the 4 (or more: least-squares) active equalities |p-x_j|-r_j = t
+    d = p - xn
+    dist = np.sqrt((d * d).sum(axis=1))
+    c = dist - rn
+    act = np.argsort(c - c.min(), kind="stable")[:4]
+    z = np.append(p, c.min())
+    for _ in range(20):
+        d = z[:3] - xn[act]
+        dist = np.sqrt((d * d).sum(axis=1))
+        res = dist - rn[act] - z[3]
+        jac = np.hstack([d / dist[:, None], -np.ones((4, 1))])
+        try:
+            dz = np.linalg.solve(jac, -res)
+        except np.linalg.LinAlgError:
+            break
+        z = z + dz
+        if np.max(np.abs(dz)) < tol:
+            break
+    if np.linalg.norm(z[:3] - p) < 0.5 * radius.min():  # accept the polish only if it stayed local
+        p = z[:3]
+    t = float(np.min(np.linalg.norm(x[others] - p, axis=1) - radius[others]))  # against all
+    return p, t
+
+
+def _deflate(pos, radius, pairs, target, gap, max_iter=20):
     """Move the centres so that contact c has overlap target[c], keeping its network.
 
     Gauss–Newton on the contact distances |xj - xi| = ri + rj - target: each step is
@@ -395,12 +510,12 @@ def _deflate(pos, radius, pairs, overlap, target, gap, max_iter=20):
     return x, held, resid
 
 
-def _porosity_in_hull(pos, radius, hull_pts, n_grid=64):
+def _porosity_in_hull(pos, radius, hull_pts, n_grid=48):
     """Porosity of the convex hull of ``hull_pts`` by midpoint quadrature on a regular grid.
 
-    Deterministic (no Monte Carlo); the error is ~ surface/volume * spacing^2, well below
-    1e-3 at n_grid = 64 for this cell. A point is solid if it is inside any sphere; since
-    spheres barely overlap, checking the 8 nearest centres is enough.
+    Deterministic (no Monte Carlo); at n_grid = 48 it agrees with a 128^3 grid within
+    1e-3 for this cell. A point is solid if it is inside any sphere; since spheres
+    barely overlap, checking the 8 nearest centres is enough.
     """
     lo, hi = hull_pts.min(axis=0), hull_pts.max(axis=0)
     step = (hi - lo) / n_grid
@@ -431,7 +546,7 @@ def packing_stats(pos, radius, boundary, kn: float = 1000.0, p0: float = 2.0, to
     nrm = l / dist[:, None]
     f = kn * np.maximum(ov, 0.0)[:, None] * nrm  # force of A on B: pushes B along +n
     hull_vol = ConvexHull(pos[boundary]).volume
-    sigma = f.T @ l / hull_vol
+    sigma = np.einsum("ci,cj->ij", f, l) / hull_vol  # SPEC §2 Love–Weber
     p_ov = np.trace(sigma) / 3.0
     rmin_pair = np.minimum(radius[pairs[:, 0]], radius[pairs[:, 1]])
     internal = ~boundary
@@ -460,7 +575,7 @@ def packing_stats(pos, radius, boundary, kn: float = 1000.0, p0: float = 2.0, to
         "coordination_all": float(2.0 * len(pairs) / n),
         "min_cage_margin_internal": float(min(margins)),
         "porosity_hull": float(_porosity_in_hull(pos, radius, pos[boundary])),
-        "porosity_definition": "1 - solid fraction inside the convex hull of the boundary centres (grid quadrature, 64^3)",
+        "porosity_definition": "1 - solid fraction inside the convex hull of the boundary centres (midpoint grid quadrature, 48^3 over the bounding box, error ~1e-3)",
         "hull_volume": float(hull_vol),
         "max_overlap_over_rmin": float(np.max(ov / rmin_pair)) if len(ov) else 0.0,
         "min_overlap_over_rmin": float(np.min(ov / rmin_pair)) if len(ov) else 0.0,
@@ -472,18 +587,18 @@ def packing_stats(pos, radius, boundary, kn: float = 1000.0, p0: float = 2.0, to
         "kn": kn,
         "p0": p0,
         "internal_inside_boundary_hull": bool(inside.all()),
+        "rattler_rule": RATTLER_RULE,
         "n_rattlers": int(len(rat)),
         "rattlers": [int(i) for i in rat],
     }
 
 
-def _internal_rattlers(x, radius, n_internal):
-    """Rattlers among the would-be internal spheres of the current configuration."""
-    return find_rattlers(x, radius, shell_core_split(x, n_internal))
+DEFAULT_SEED = 1
+DEFAULT_FRICTION = 0.1
 
 
-def generate(seed: int = 1, n: int = 141, n_internal: int = 33, d_min: float = 0.4, d_max: float = 0.8,
-             generation_friction: float = 0.1, overlap_target: float = 1e-5) -> dict:
+def generate(seed: int = DEFAULT_SEED, n: int = 141, n_internal: int = 33, d_min: float = 0.4, d_max: float = 0.8,
+             generation_friction: float = DEFAULT_FRICTION, overlap_target: float = 1e-5) -> dict:
     """Generate the random141 packing (see the module docstring for the method).
 
     Parameters: ``seed`` of ``numpy.random.default_rng`` (diameters first, then RSA
@@ -503,8 +618,7 @@ def generate(seed: int = 1, n: int = 141, n_internal: int = 33, d_min: float = 0
     if not (generation_friction >= 0 and overlap_target > 0):
         raise ValueError("need generation_friction >= 0 and overlap_target > 0")
     rng = np.random.default_rng(seed)
-    drawn = 0.5 * rng.uniform(d_min, d_max, size=n)
-    radius = drawn.copy()
+    radius = 0.5 * rng.uniform(d_min, d_max, size=n)
     vs = 4.0 / 3.0 * math.pi * np.sum(radius ** 3)
     half = 0.5 * (vs / _PHI_START) ** (1.0 / 3.0)
     pos = _rsa(rng, radius, half)
@@ -515,38 +629,38 @@ def generate(seed: int = 1, n: int = 141, n_internal: int = 33, d_min: float = 0
     p_gen = _GEN_STRAIN / dbar
     converged = dem.run(p_gen, _GEN_STRAIN, _UNBALANCED_TOL)
 
-    # 2. rattler repair: an internal sphere left loose in its cage is grown until its cage
-    # holds it -- to the radius that reaches its 4th nearest neighbour's surface, capped
-    # at d_max/2 -- and the assembly re-equilibrated. Only the few loose (small) spheres
-    # change size; every change is reported in the stats.
-    r_cap = 0.5 * d_max
-    for _ in range(_REPAIR_ROUNDS):
-        rat = _internal_rattlers(dem.x.T, dem.r, n_internal)
-        rat = rat[dem.r[rat] < r_cap]
-        if len(rat) == 0:
-            break
-        r_new = dem.r.copy()
+    # 2. cage the rattlers: a would-be internal sphere that its contacts do not hold is
+    # moved to the point of its cage with the most room and resized to fill it (touching
+    # >= 4 neighbours, overlapping none, carrying no force). This is the one change to
+    # the drawn sizes; it is local, leaves the jammed network as it is, and is reported.
+    x = dem.x.T.copy()
+    radius = dem.r.copy()
+    drawn = radius.copy()
+    r_cap, r_low = 0.5 * d_max, 0.5 * d_min
+    for _ in range(4):  # the split can shift by a sphere as centres move: re-check
+        near = shell_core_split(x, min(n_internal + _SPLIT_BUFFER, n - 1))
+        rat = find_rattlers(x, radius, near, overlap_tol=_TOUCH_TOL, min_margin=_CAGE_MARGIN)
+        fixed = False
         for i in rat:
-            gaps = np.linalg.norm(dem.x.T - dem.x[:, i], axis=1) - dem.r
-            gaps[i] = np.inf
-            r4 = np.partition(gaps, 3)[3]
-            r_new[i] = min(r_cap, max(r4 * (1.0 + _GEN_STRAIN), dem.r[i] * (1.0 + _REPAIR_MIN_GROWTH)))
-        dem.set_radius(r_new)
-        converged &= dem.run(p_gen, _GEN_STRAIN, _UNBALANCED_TOL)
+            p, t = _fit_in_cage(x, radius, i)
+            # a squeezed sphere (cage tighter than it by about the jamming overlap) may
+            # shrink by that much; otherwise only growth, and within [d_min, d_max]
+            if max(radius[i] - 2.0 * _GEN_STRAIN * dbar, r_low) <= t <= r_cap and t != radius[i]:
+                x[i], radius[i] = p, t
+                fixed = True
+        if not fixed:
+            break
 
     # 3. deflate by construction: same contacts, overlaps scaled to the target mean,
     # the weakest lifted to a floor so that every contact is unmistakably one
-    radius = dem.r.copy()
-    x = dem.x.T.copy()
-    pairs, ov = contact_pairs(x, radius)
+    pairs, ov = contact_pairs(x, radius, _TOUCH_TOL)
     target = overlap_target * radius.mean()
-    tov = np.maximum(ov * (target / ov.mean()), _OVERLAP_FLOOR * target)
-    x, n_held, resid = _deflate(x, radius, pairs, ov, tov, target)
+    tov = np.maximum(ov * (target / ov[ov > 0].mean()), _OVERLAP_FLOOR * target)
+    x, n_held, resid = _deflate(x, radius, pairs, tov, target)
 
     pos = x - x.mean(axis=0)
     boundary = shell_core_split(pos, n_internal)
     stats = packing_stats(pos, radius, boundary)
-    grown = np.flatnonzero(radius != drawn)
     stats.update({
         "seed": int(seed),
         "generation_friction": float(generation_friction),
@@ -554,10 +668,11 @@ def generate(seed: int = 1, n: int = 141, n_internal: int = 33, d_min: float = 0
         "dem_steps": int(dem.steps),
         "dem_converged": bool(converged),
         "n_held_apart": int(n_held),
+        "n_resized": int(np.sum(radius != drawn)),
+        "resized": [{"id": int(j), "drawn_radius": float(drawn[j]), "radius": float(radius[j])}
+                    for j in np.flatnonzero(radius != drawn)],
         "deflation_residual": resid,
-        "cell_half_width": float(dem.h),
-        "solid_fraction_cell": float(4.0 / 3.0 * math.pi * np.sum(radius ** 3) / (2.0 * dem.h) ** 3),
-        "n_grown": int(len(grown)),
-        "grown": [{"id": int(i), "drawn_radius": float(drawn[i]), "radius": float(radius[i])} for i in grown],
+        "cell_half_width_at_jamming": float(dem.h),
+        "solid_fraction_cell_at_jamming": float(4.0 / 3.0 * math.pi * np.sum(radius ** 3) / (2.0 * dem.h) ** 3),
     })
     return {"pos": pos, "radius": radius, "boundary": boundary, "stats": stats}

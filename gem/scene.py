@@ -68,6 +68,8 @@ def _dem_common(damping_default: float) -> dict:
         "density": Key(2.65, float, positive, "particle density (mass does not enter a quasi-static answer)"),
         "density_scaling": Key(False, bool, None, "scale masses so every sphere has the same critical step"),
         "timeout_s": Key(3600.0, float, positive, "wall-clock limit of the engine subprocess"),
+        "slip_eps": Key(1e-3, float, in_range(0.0, 0.1), "slip test |ft| >= (1 - eps) tan(phi) fn for this engine's output: "
+                        "damped contacts settle just below the Coulomb cap while a stage relaxes (SPEC 2 allows an engine eps; GEM uses 1e-9)"),
     }
 
 
@@ -111,6 +113,9 @@ SCHEMA: dict[str, Any] = {
         # YADE relaxes a stage in a few hundred steps: checking every 50 steps halves the
         # steps per stage against 100 at the same accuracy (fcc14 and random141 measured)
         "check_interval": Key(50, int, positive, "steps between servo updates / checks"),
+        # the script's servo modulus is the affine (Voigt) upper bound, so a full
+        # correction per check does not overshoot (fcc14, random141 measured)
+        "servo_gain": Key(1.0, float, in_range(0.0, 2.0, lo_open=True), "fraction of the estimated strain correction applied per check"),
         "servo_modulus": Key(0.0, float, nonnegative, "servo modulus M (stress/strain); 0 = affine estimate from the packing's touching pairs"),
         "progress_every": Key(50, int, nonnegative, "the script prints a line every N recorded stages (0: never)"),
     },

@@ -69,8 +69,9 @@ def run_subprocess(argv, cwd: Path, log: Path, timeout_s: float) -> float:
     return time.perf_counter() - t0
 
 
-def assemble(scene, raw: RawRun, packing) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
-    """Neutral raw tables -> SPEC stages/contacts, stress recomputed from the contacts."""
+def assemble(scene, raw: RawRun, packing, slip_eps: float) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
+    """Neutral raw tables -> SPEC stages/contacts, stress recomputed from the contacts;
+    slip flags with the engine's ``slip_eps`` (recorded in meta.json)."""
     from gem.measures import hull_volume
 
     friction = scene.data["contact"]["friction_deg"]
@@ -91,7 +92,7 @@ def assemble(scene, raw: RawRun, packing) -> tuple[pd.DataFrame, pd.DataFrame, d
         i1, i2 = c["id1"].to_numpy(int), c["id2"].to_numpy(int)
         table = records.contact_table(row.stage, i1, i2, c[["fx", "fy", "fz"]].to_numpy(),
                                       c[["nx", "ny", "nz"]].to_numpy(), xyz[i2] - xyz[i1],
-                                      c["overlap"].to_numpy(), friction)
+                                      c["overlap"].to_numpy(), friction, eps=slip_eps)
         volume = hull_volume(xyz[boundary_ids])
         rec, previous = records.stage_row(
             stage=int(row.stage), phase=row.phase, targets=(row.target_sx, row.target_sy, row.target_sz),
@@ -141,7 +142,8 @@ def run_dem(scene, adapter, out_dir: Path, *, progress: bool | None = None) -> P
             raise EngineError(f"could not read {adapter.NAME} output: {exc}", log_tail(log)) from exc
         if raw.end_reason not in END_REASONS:
             raise EngineError(f"{adapter.NAME} reported an unknown end reason {raw.end_reason!r}", log_tail(log))
-        stages, contacts, info = assemble(scene, raw, packing)
+        stages, contacts, info = assemble(scene, raw, packing, settings["slip_eps"])
+        info["slip_eps"] = settings["slip_eps"]
         meta.update(info)
         meta.update(raw.extra_meta)
         meta.update(end_reason=raw.end_reason, end_detail=raw.end_detail, exit_status=0,

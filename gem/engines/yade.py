@@ -39,10 +39,6 @@ STAGE_COLUMNS = ["stage", "phase", "target_sx", "target_sy", "target_sz", "ex", 
 CONTACT_COLUMNS = ["stage", "id1", "id2", "fx", "fy", "fz", "nx", "ny", "nz", "fn", "ft", "overlap"]
 POSITION_COLUMNS = ["stage", "id", "x", "y", "z"]
 
-# settings the script needs that the scene schema may not (yet) carry
-SCRIPT_DEFAULTS = {"servo_modulus": 0.0, "progress_every": 50}
-
-
 def available() -> bool:
     return shutil.which(BINARY) is not None
 
@@ -66,9 +62,7 @@ def command(script: Path) -> list[str]:
 
 
 def _settings(scene) -> dict:
-    s = dict(SCRIPT_DEFAULTS)
-    s.update(scene.data["yade"])
-    return s
+    return dict(scene.data["yade"])
 
 
 def _literal(value) -> str:

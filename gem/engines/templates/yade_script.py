@@ -41,9 +41,12 @@
 #     (density_i = density * (R_max / R_i)^3, inertia 0.4 m R_i^2). Mass does
 #     not enter the quasi-static answer; equal masses give every sphere the same
 #     critical step. The densities used are written into raw/end.json.
-#   * stress (compression positive), boundary-force form
-#         sigma_ii = sum_b F_b,i (x_b - c)_i / V,   V = V0 (1-ex)(1-ey)(1-ez)
-#     F_b = total contact force on boundary sphere b (O.forces.f).
+#   * stress (compression positive), contact (Love-Weber) form of SPEC section 2
+#         sigma_ij = (1/V) sum_c f_i l_j,   V = V0 (1-ex)(1-ey)(1-ez)
+#     = -getStress(V) (YADE's is tension positive; it sums over all real
+#     interactions, f = normalForce + shearForce, l = x2 - x1). It equals the
+#     boundary-force form sum_b F_b,i (x_b - c)_i / V up to the internal
+#     spheres' unbalanced forces, and costs ~5 us instead of a Python loop.
 #   * servo, after every chunk of check_interval steps:
 #         E_i += servo_gain * (T_i - sigma_i) / M
 #     (a compressive stress below target compresses more). M is a fixed
@@ -90,9 +93,9 @@ SETTINGS = {
     "timestep_factor": 0.2,    # dt = factor * dt_crit (formula above)
     "unbalanced_tol": 1e-4,    # unbalancedForce() at a recorded stage
     "stress_tol": 1e-4,        # max |sigma_i - T_i| / P0 at a recorded stage
-    "servo_gain": 0.5,         # fraction of the stress error corrected per check
-    "servo_modulus": 0.0,      # M; 0 = estimate from the initial contacts
-    "check_interval": 100,     # steps per chunk (servo + checks)
+    "servo_gain": 1.0,         # fraction of the stress error corrected per check
+    "servo_modulus": 0.0,      # M; 0 = affine estimate from the initial contacts
+    "check_interval": 50,      # steps per chunk (servo + checks)
     "max_steps_per_stage": 200000,
     "max_strain": 0.2,         # |E_i| above this: strain_runaway
     "density": 2.65,           # particle density (mass units are arbitrary)
@@ -171,18 +174,35 @@ def read_targets(path):
 
 
 STAGES = read_targets(os.path.join(HERE, TARGETS_FILE))
-# stop a little before an outside time limit of timeout_s so that end.json is written
-TIME_LIMIT = S["timeout_s"] - min(10.0, 0.1 * S["timeout_s"])
+
+
+def process_age():
+    """Seconds since this process started (YADE's start-up included; Linux /proc)."""
+    try:
+        with open("/proc/self/stat") as fh:
+            start_ticks = float(fh.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as fh:
+            up = float(fh.read().split()[0])
+        return up - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
+# stop a little before an outside time limit of timeout_s (counted from the process
+# start) so that end.json is still written
+TIME_LIMIT = S["timeout_s"] - min(10.0, 0.1 * S["timeout_s"]) - process_age()
 
 # -------------------------------------------------------------- materials ----
 R_MAX = max(p[2] for p in PACK)
 RHO = {}
-TAN_PHI = math.tan(math.radians(FRICTION_DEG))
 ID_OF_BODY = {}          # YADE body id -> packing id
 BODY_OF_ID = {}
+# YADE computes ks = 2 (Ea Ra nua)(Eb Rb nub) / (Ea Ra nua + Eb Rb nub): 0/0 for
+# poisson = 0, so kt = 0 uses poisson = 1e-300, whose product underflows to ks = 0.
+POISSON = KT / KN if KT > 0.0 else 1e-300
 for pid, pos, rad, is_b in PACK:
     rho = S["density"] * ((R_MAX / rad) ** 3 if S["density_scaling"] else 1.0)
-    mat = O.materials.append(FrictMat(young=KN / rad, poisson=KT / KN,
+    mat = O.materials.append(FrictMat(young=KN / rad, poisson=POISSON,
                                       frictionAngle=math.radians(FRICTION_DEG),
                                       density=rho, label="m%d" % pid))
     b = sphere(pos, rad, material=mat)
@@ -222,9 +242,12 @@ O.dt = S["timestep_factor"] * DT_CRIT
 
 # ------------------------------------------------- servo modulus estimate ----
 def modulus_estimate():
-    """Affine normal-spring modulus of the initially touching pairs:
-    M = max_i sum_c KN l_c^2 n_ci^4 / V0 (gap <= 1e-6 (r1+r2)); never below
-    KN / (2 R_MAX) / 10 so that a packing without initial contacts still moves."""
+    """Affine (Voigt) modulus of the initially touching pairs (gap <= 1e-6 (r1+r2)):
+        M = max_i (1/V0) sum_c l_c^2 (KN n_ci^4 + KT n_ci^2 (1 - n_ci^2)),
+    the stress sigma_ii per unit strain E_i if every sphere followed the boundary
+    strain. It bounds the true tangent modulus of that contact network from above,
+    so servo_gain <= 1 does not overshoot a stage quasi-statically. Never below
+    KN / (2 R_MAX) / 10, so that a packing without initial contacts still moves."""
     if S["servo_modulus"] > 0:
         return float(S["servo_modulus"]), "setting"
     cell = 2.0 * R_MAX * (1.0 + 1e-6)
@@ -246,7 +269,8 @@ def modulus_estimate():
                         dist = math.sqrt(sum(v * v for v in l))
                         if dist <= (rad + q[2]) * (1.0 + 1e-6) and dist > 0.0:
                             for j in range(3):
-                                acc[j] += KN * dist * dist * (l[j] / dist) ** 4
+                                nj2 = (l[j] / dist) ** 2
+                                acc[j] += dist * dist * (KN * nj2 * nj2 + KT * nj2 * (1.0 - nj2))
     est = max(acc) / V0
     floor = KN / (2.0 * R_MAX) / 10.0
     return max(est, floor), "affine estimate of initial contacts"
@@ -272,40 +296,41 @@ STAGE_CHECKS = 0
 N_RECORDED = 0
 END = {"end_reason": None, "end_detail": None}
 ERROR = []
-LAST = {}
-
-
-def boundary_target(k, e):
-    X = B_REF[k]
-    return tuple(CENTRE[j] + (1.0 - e[j]) * (X[j] - CENTRE[j]) for j in range(3))
 
 
 def measure():
+    """(sigma_x, sigma_y, sigma_z) compression positive, and unbalancedForce()."""
     vol = V0 * (1.0 - E[0]) * (1.0 - E[1]) * (1.0 - E[2])
-    s = [0.0, 0.0, 0.0]
-    for bid in B_IDS:
-        f = O.forces.f(bid)
-        x = O.bodies[bid].state.pos
-        for j in range(3):
-            s[j] += f[j] * (x[j] - CENTRE[j])
-    s = [v / vol for v in s]
-    if I_IDS:
-        unb = unbalancedForce()
-        if not math.isfinite(unb):        # no contact force yet (0/0)
-            unb = float("inf")
-    else:
-        unb = 0.0
+    sig = getStress(vol)          # YADE: (1/V) sum_c f (x) l, tension positive
+    s = [-sig[0, 0], -sig[1, 1], -sig[2, 2]]
+    if not I_IDS:
+        return s, 0.0
+    # unbalancedForce() = mean |F| over bodies not blocked in all 6 DOF / mean
+    # |contact force|; boundary spheres free to rotate count in it, so take them out
+    unb = unbalancedForce()
+    if B_COUNTED and math.isfinite(unb) and unb > 0.0:
+        f_all = [O.forces.f(i).norm() for i in B_IDS + I_IDS]
+        mean_contact = (sum(f_all) / len(f_all)) / unb
+        unb = (sum(f_all[len(B_IDS):]) / len(I_IDS)) / mean_contact
+    if not math.isfinite(unb):        # no contact force yet (0/0)
+        unb = float("inf")
     return s, unb
 
 
+B_COUNTED = BOUNDARY_ROTATION != "fixed"   # unbalancedForce() includes them
+B_STATES = [O.bodies[bid].state for bid in B_IDS]
+B_ARM = [tuple(X[j] - CENTRE[j] for j in range(3)) for X in B_REF]   # X_b - c
+
+
 def set_boundary_velocities():
+    """v_b = (x_b(E) - x_b) / (check_interval * dt): the boundary arrives at
+    x_b(E) = c + (I - E)(X_b - c) exactly at the next check, whatever drift."""
     h = int(S["check_interval"]) * O.dt
-    for k, bid in enumerate(B_IDS):
-        st = O.bodies[bid].state
-        xt = boundary_target(k, E)
+    a0, a1, a2 = 1.0 - E[0], 1.0 - E[1], 1.0 - E[2]
+    c0, c1, c2 = CENTRE
+    for st, d in zip(B_STATES, B_ARM):
         x = st.pos
-        st.vel = Vector3((xt[0] - x[0]) / h, (xt[1] - x[1]) / h, (xt[2] - x[2]) / h)
-        st.angVel = Vector3(0, 0, 0) if BOUNDARY_ROTATION == "fixed" else st.angVel
+        st.vel = Vector3((c0 + a0 * d[0] - x[0]) / h, (c1 + a1 * d[1] - x[1]) / h, (c2 + a2 * d[2] - x[2]) / h)
 
 
 def write_stage_row(row, s, unb, steps, converged):
@@ -371,7 +396,6 @@ def _check():
     if not all(math.isfinite(v) for v in s):
         fail("stage %d: non-finite stress %r" % (row[0], s))
     steps = O.iter - STAGE_ITER0
-    LAST.update(s=s, unb=unb, steps=steps)
     if DRIVE == "stress":
         T = row[2:5]
         err = max(abs(s[j] - T[j]) for j in range(3))
