@@ -4,7 +4,7 @@
     scene = gem.load_scene("reference_runs/scenes/fcc14.toml", ["loading.mu_sigma=0.5"])
     run = gem.run(scene, engine="gem")            # -> gem.Run (stages, contacts, meta)
     yade = gem.run(scene, engine="yade")
-    cmp = gem.compare([run, yade])                # -> Comparison (.metrics DataFrame, .failures)
+    cmp = gem.compare_runs([run, yade])           # -> Comparison (.metrics DataFrame, .failures)
     gem.plot_fig3([run, yade])
 
 The CLI (``gemwb``) is a thin layer over these functions.
@@ -17,7 +17,7 @@ from pathlib import Path
 from gem.rundir import Run, read_run
 from gem.scene import Scene, load_scene
 
-__all__ = ["Scene", "Run", "load_scene", "run", "read_run", "compare", "stage_targets"]
+__all__ = ["Scene", "Run", "load_scene", "run", "read_run", "compare_runs", "stage_targets"]
 
 
 def _scene(scene, overrides=()) -> Scene:
@@ -39,7 +39,7 @@ def run(scene, engine: str = "gem", out_dir=None, overrides=(), progress: bool |
     return read_run(path)
 
 
-def compare(runs, reference=None, tolerances=None):
+def compare_runs(runs, reference=None, tolerances=None):
     """Compare runs stage by stage (SPEC §5); ``runs`` are :class:`Run` objects or paths.
     Returns a :class:`gem.compare.Comparison` (``.metrics``, ``.failures``, ``.passed``)."""
     from gem import compare as _compare

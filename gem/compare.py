@@ -512,6 +512,10 @@ def _slip_rows(run_sd: SlipData, ref_sd: SlipData, m: pd.DataFrame, run: Run, re
              detail="mean |onset_run − onset_ref| over pairs sliding in both, stages"),
         dict(part="slip", metric="onset_diff_max", value=float(d.max()) if len(d) else 0.0, reference_value=np.nan,
              detail="max |onset_run − onset_ref|, stages"),
+        dict(part="slip", metric="onset_within_1_fraction", value=float((d <= 1).mean()) if len(d) else 1.0,
+             reference_value=np.nan,
+             detail="fraction of pairs sliding in both whose onsets are at most one stage apart (robust to the few "
+                    "contacts that approach the Coulomb limit tangentially, whose onset is ill-conditioned)"),
         dict(part="slip", metric="onset_only_reference", value=int(((ot["onset_ref"] >= 0) & (ot["onset_run"] < 0)).sum()),
              reference_value=np.nan, detail="pairs sliding in the reference only"),
         dict(part="slip", metric="onset_only_run", value=int(((ot["onset_run"] >= 0) & (ot["onset_ref"] < 0)).sum()),
