@@ -7,9 +7,10 @@ peak resident memory ``ru_maxrss`` belongs to that case alone):
 - ``random141``, full path (the shipped scene and committed packing);
 - ``fccblock-M``: a generated FCC block of equal spheres (M lattice sites per edge, sites
   with even index sum, nearest neighbours exactly touching), the outer shell of sites as
-  boundary particles — fcc14 is the M = 3 member of this family. Sizes 500, 2048, 5324,
-  9842 spheres; a few stages each (isotropic consolidation to p0 in 2 stages, then 2
-  triaxial stages far enough to make contacts slide). fcc14's contact law and p0.
+  boundary particles — fcc14 is the M = 3 member of this family. Sizes 500, 2048 and
+  9842 spheres by default (``--sizes 10,16,22,27`` adds 5324); 4 stages each (isotropic
+  consolidation to p0 in 2 stages, then 2 triaxial stages of Δσz = 2, still elastic —
+  the lattice slips only at (εz − εx)/(εz + εx) = (kn/kt)·tan φ). fcc14's contact law, p0.
 
 Per case: spheres, unknowns (internal DOFs + 3 boundary strains), stages, NR iterations
 (linear solves), wall time, time per iteration and its split into force evaluation
@@ -17,8 +18,8 @@ Per case: spheres, unknowns (internal DOFs + 3 boundary strains), stages, NR ite
 (``newton._solve``), measured by wrapping those functions at run time (the solver is not
 modified), and peak RSS. Writes ``gem.csv``, ``scaling.csv`` (exponent of time per
 iteration against N from the fccblock cases), ``scaling.png``, ``solver_experiment.csv``
-(alternatives to SuperLU with default COLAMD ordering on a Jacobian saved from the
-largest case).
+(alternatives to SuperLU with COLAMD ordering, the current ``newton._solve``, on the last
+linear system of fcc14 μσ = −1, random141 and two FCC blocks).
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ ROOT = Path(__file__).resolve().parent.parent
 SCENES = ROOT / "reference_runs" / "scenes"
 OUT = ROOT / "reports" / "bench"
 MU_SIGMAS = (-1.0, -0.5, 0.0, 0.5, 1.0)
-BLOCK_SIZES = (10, 16, 22, 27)   # 500, 2048, 5324, 9842 spheres
+BLOCK_SIZES = (10, 16, 27)   # 500, 2048, 9842 spheres (22 → 5324 also works)
 
 
 # ---------------------------------------------------------------- generated packing
@@ -218,102 +219,117 @@ def baseline_rss_mb() -> float:
 
 # ------------------------------------------------------------------ solver experiment
 
-def solver_experiment(jac: Path, rhs_path: Path, out_csv: Path, repeats: int = 1) -> list[dict]:
-    """Alternatives to ``splu(J)`` (SuperLU, COLAMD) on one saved Jacobian: the time, the
-    relative residual ‖J x − b‖/‖b‖ and, for factorisations, the fill (nnz(L+U))."""
-    import scipy.sparse as sp
+def _lu(J, b, **kw):
     import scipy.sparse.linalg as spla
 
-    J = sp.load_npz(jac).tocsc()
-    b = np.load(rhs_path)
-    nb = np.linalg.norm(b)
-    rows = []
+    F = spla.splu(J, **kw)
+    return F.solve(b), f"nnz(L+U) = {F.L.nnz + F.U.nnz}"
 
-    def record(name, fn):
-        best = math.inf
-        x = info = None
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            try:
-                x, info = fn()
-            except Exception as exc:  # noqa: BLE001 - an experiment: record the failure
-                x, info = None, f"failed: {type(exc).__name__}: {exc}"[:120]
-            best = min(best, time.perf_counter() - t0)
-        res = float(np.linalg.norm(J @ x - b) / nb) if x is not None and np.all(np.isfinite(x)) else float("nan")
-        rows.append({"method": name, "n": J.shape[0], "nnz": J.nnz, "seconds": best, "rel_residual": res, "info": str(info)})
-        print(f"  {name:44s} {best:9.3f} s  residual {res:.2e}  {info}", file=sys.stderr)
 
-    def lu(**kw):
-        def f():
-            F = spla.splu(J, **kw)
-            return F.solve(b), f"nnz(L+U) = {F.L.nnz + F.U.nnz}"
-        return f
+def _ilu_krylov(J, b, method: str, drop_tol=1e-4, fill=10.0, rtol=1e-12):
+    import scipy.sparse.linalg as spla
 
-    record("splu COLAMD (current newton._solve)", lu())
-    record("splu MMD_AT_PLUS_A", lu(permc_spec="MMD_AT_PLUS_A"))
-    record("splu MMD_AT_PLUS_A, symmetric mode", lu(permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                                                    options=dict(SymmetricMode=True)))
+    ilu = spla.spilu(J, drop_tol=drop_tol, fill_factor=fill, permc_spec="MMD_AT_PLUS_A")
+    M = spla.LinearOperator(J.shape, ilu.solve)
+    it = [0]
 
-    # Krylov on the non-symmetric system, preconditioned by an incomplete LU
-    def krylov(method, drop_tol, fill, rtol=1e-12):
-        def f():
-            ilu = spla.spilu(J, drop_tol=drop_tol, fill_factor=fill, permc_spec="MMD_AT_PLUS_A")
-            M = spla.LinearOperator(J.shape, ilu.solve)
-            it = [0]
+    def cb(_):
+        it[0] += 1
+    if method == "gmres":
+        x, info = spla.gmres(J, b, M=M, rtol=rtol, atol=0.0, restart=100, maxiter=20, callback=cb, callback_type="pr_norm")
+    else:
+        x, info = spla.bicgstab(J, b, M=M, rtol=rtol, atol=0.0, maxiter=500, callback=cb)
+    return x, f"info {info}, {it[0]} iterations, ilu nnz {ilu.L.nnz + ilu.U.nnz}"
 
-            def cb(_):
-                it[0] += 1
-            x, info = method(J, b, M=M, rtol=rtol, atol=0.0, maxiter=500, callback=cb)
-            return x, f"info {info}, {it[0]} iterations, ilu nnz {ilu.L.nnz + ilu.U.nnz}"
-        return f
 
-    record("gmres + spilu(1e-4, fill 10)", krylov(lambda *a, **k: spla.gmres(*a, restart=100, callback_type="pr_norm", **k), 1e-4, 10))
-    record("bicgstab + spilu(1e-4, fill 10)", krylov(spla.bicgstab, 1e-4, 10))
+def _block_jacobi_gmres(J, b, rtol=1e-12, method="gmres"):
+    """GMRES preconditioned by the inverse 6×6 diagonal block of each sphere (free DOFs
+    are sorted by global index, so sphere k owns unknowns 6k..6k+5; the last 3 unknowns
+    are the boundary strains, preconditioned by their 3×3 block)."""
+    import scipy.sparse.linalg as spla
 
-    # block-Jacobi (6×6 per sphere) preconditioned GMRES: the cheapest option
-    def block_jacobi():
-        n = J.shape[0]
-        nf = n - 3
-        nsph = nf // 6
-        Jr = J.tocsr()
-        blocks = np.zeros((nsph, 6, 6))
-        # free DOFs are sorted by global index, so sphere k owns rows 6k..6k+5
-        for a in range(6):
-            for c in range(6):
-                rr = np.arange(nsph) * 6 + a
-                cc = np.arange(nsph) * 6 + c
-                blocks[:, a, c] = np.asarray(Jr[rr, cc]).ravel()
-        inv = np.linalg.inv(blocks)
-        tail = np.diag(J.diagonal()[nf:])
-        tail_inv = np.linalg.inv(tail) if np.all(np.diag(tail) != 0) else np.eye(3)
+    n = J.shape[0]
+    nf = n - 3
+    nsph = nf // 6
+    C = J.tocoo()
+    r, c, v = C.row, C.col, C.data
+    k = (r < nf) & (c < nf) & (r // 6 == c // 6)
+    blocks = np.zeros((nsph, 6, 6))
+    np.add.at(blocks, (r[k] // 6, r[k] % 6, c[k] % 6), v[k])
+    inv = np.linalg.inv(blocks)
+    tail = J[nf:, nf:].toarray()
+    tail_inv = np.linalg.inv(tail)
 
-        def apply(v):
-            out = np.empty_like(v)
-            out[:nf] = np.einsum("kab,kb->ka", inv, v[:nf].reshape(nsph, 6)).ravel()
-            out[nf:] = tail_inv @ v[nf:]
-            return out
-        M = spla.LinearOperator(J.shape, apply)
-        it = [0]
+    def apply(v):
+        out = np.empty_like(v)
+        out[:nf] = np.einsum("kab,kb->ka", inv, v[:nf].reshape(nsph, 6)).ravel()
+        out[nf:] = tail_inv @ v[nf:]
+        return out
+    M = spla.LinearOperator(J.shape, apply)
+    it = [0]
 
-        def cb(_):
-            it[0] += 1
-        x, info = spla.gmres(J, b, M=M, rtol=1e-12, atol=0.0, restart=200, maxiter=50, callback=cb, callback_type="pr_norm")
-        return x, f"info {info}, {it[0]} inner iterations"
+    def cb(_):
+        it[0] += 1
+    if method == "gmres":
+        x, info = spla.gmres(J, b, M=M, rtol=rtol, atol=0.0, restart=50, maxiter=60, callback=cb, callback_type="pr_norm")
+    else:
+        x, info = spla.bicgstab(J, b, M=M, rtol=rtol, atol=0.0, maxiter=3000, callback=cb)
+    return x, f"info {info}, {it[0]} {'inner ' if method == 'gmres' else ''}iterations"
 
-    if (J.shape[0] - 3) % 6 == 0:
-        record("gmres + block-Jacobi 6x6 (restart 200)", block_jacobi)
+
+# name → (function(J, b), run above this many unknowns?)
+SOLVERS = {
+    "splu COLAMD (current newton._solve)": (lambda J, b: _lu(J, b), True),
+    "splu MMD_AT_PLUS_A": (lambda J, b: _lu(J, b, permc_spec="MMD_AT_PLUS_A"), False),
+    "splu MMD_AT_PLUS_A + SymmetricMode": (lambda J, b: _lu(J, b, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                                              options=dict(SymmetricMode=True)), False),
+    "gmres + spilu(drop 1e-4, fill 10)": (lambda J, b: _ilu_krylov(J, b, "gmres"), False),
+    "bicgstab + spilu(drop 1e-4, fill 10)": (lambda J, b: _ilu_krylov(J, b, "bicgstab"), False),
+    "gmres(50) + block-Jacobi 6x6": (_block_jacobi_gmres, True),
+    "bicgstab + block-Jacobi 6x6": (lambda J, b: _block_jacobi_gmres(J, b, method="bicgstab"), True),
+}
+LARGE = 20000   # unknowns above which the slow variants are skipped (measured slower than COLAMD at 2k–10k)
+
+
+def solver_experiment(cases: list[tuple[str, Path, Path]], out_csv: Path, methods=None) -> list[dict]:
+    """Alternatives to ``splu(J)`` (SuperLU, COLAMD) on saved Jacobians: time, relative
+    residual ‖J x − b‖/‖b‖ and, for factorisations, the fill nnz(L+U)."""
     import csv
 
-    with open(out_csv, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    import scipy.sparse as sp
+
+    rows = []
+    for label, jac, rhs_path in cases:
+        J = sp.load_npz(jac).tocsc()
+        b = np.load(rhs_path)
+        nb = np.linalg.norm(b)
+        for name, (fn, large_ok) in SOLVERS.items():
+            if methods and name not in methods:
+                continue
+            if J.shape[0] > LARGE and not large_ok:
+                continue
+            t0 = time.perf_counter()
+            try:
+                x, info = fn(J, b)
+            except Exception as exc:  # noqa: BLE001 - an experiment: record the failure
+                x, info = None, f"failed: {type(exc).__name__}: {exc}"[:160]
+            dt = time.perf_counter() - t0
+            ok = x is not None and np.all(np.isfinite(x))
+            res = float(np.linalg.norm(J @ x - b) / nb) if ok else float("nan")
+            rows.append({"jacobian": label, "n_unknowns": J.shape[0], "nnz": J.nnz, "method": name, "seconds": dt,
+                         "rel_residual": res, "info": str(info)})
+            print(f"  {label:14s} {name:40s} {dt:9.3f} s  residual {res:.2e}  {info}", file=sys.stderr, flush=True)
+    if rows:
+        with open(out_csv, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
     return rows
 
 
 # ------------------------------------------------------------------------------ main
 
-def cases(quick: bool, sizes) -> list[dict]:
+def cases(sizes) -> list[dict]:
     out = [{"name": f"fcc14 mu_sigma={mu:+g}", "kind": "scene", "scene": "fcc14.toml",
             "overrides": [f"loading.mu_sigma={mu}"]} for mu in MU_SIGMAS]
     if (ROOT / "reference_runs" / "packings" / "random141.csv").is_file():
@@ -334,6 +350,69 @@ def fit_exponent(n, t):
     return float(b), float(math.exp(a))
 
 
+def run_cases(todo, sizes, jdir: Path, args):
+    largest = max(sizes) if sizes else None
+    rows, saved = [], []
+    base = baseline_rss_mb()
+    print(f"baseline RSS (imports only): {base:.0f} MB", file=sys.stderr)
+    for c in todo:
+        if not args.no_experiment and (c["name"] == "random141" or c["name"] == "fcc14 mu_sigma=-1"
+                                       or (c["kind"] == "block" and c["m"] in (largest, 16))):
+            c["dump"] = str(jdir / (c["name"].replace(" ", "_").replace("=", "") + ".npz"))
+        print(f"running {c['name']} …", file=sys.stderr, flush=True)
+        r = run_in_subprocess(c, args.timeout)
+        r["baseline_rss_mb"] = base
+        rows.append(r)
+        print(f"  {r['case']}: {r.get('stages', '?')} stages, {r.get('nr_iterations', '?')} NR iterations, "
+              f"{r.get('wall_s', float('nan')):.2f} s, {1e3 * r.get('s_per_iteration', float('nan')):.2f} ms/iteration "
+              f"(solve {1e3 * r.get('solve_s_per_it', float('nan')):.2f} ms), peak RSS {r.get('peak_rss_mb', float('nan')):.0f} MB, "
+              f"{r.get('end_reason', '')}", file=sys.stderr, flush=True)
+        if c.get("dump") and Path(c["dump"]).is_file():
+            saved.append((c["name"], Path(c["dump"]), Path(c["dump"]).with_suffix(".rhs.npy")))
+    return rows, saved
+
+
+def scaling(df, out: Path) -> None:
+    import pandas as pd
+
+    if "nr_iterations" not in df:
+        return
+    blocks = df[df["case"].str.startswith("fccblock")].dropna(subset=["nr_iterations"])
+    if len(blocks) < 2:
+        return
+    srows = []
+    sizes = " ".join(str(int(v)) for v in blocks["n_spheres"])
+    for col in ("s_per_iteration", "newton_s_per_it", "evaluate_s_per_it", "jacobian_s_per_it", "solve_s_per_it"):
+        b, a = fit_exponent(blocks["n_spheres"], blocks[col])
+        srows.append({"quantity": col, "exponent": b, "prefactor_s": a, "sizes": sizes})
+    b, a = fit_exponent(blocks["n_spheres"], blocks["newton_s_per_it"] - blocks["solve_s_per_it"])
+    srows.append({"quantity": "newton_s_per_it minus solve", "exponent": b, "prefactor_s": a, "sizes": sizes})
+    sc = pd.DataFrame(srows)
+    sc.to_csv(out / "scaling.csv", index=False, float_format="%.6g")
+    print(sc.to_string(index=False), file=sys.stderr)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.8, 4.8), constrained_layout=True)
+    for col, lab in (("s_per_iteration", "whole run / NR iterations"), ("newton_s_per_it", "Newton (solve_stage) / NR iterations"),
+                     ("solve_s_per_it", "sparse solve (splu)"), ("jacobian_s_per_it", "Jacobian assembly"),
+                     ("evaluate_s_per_it", "force evaluation")):
+        b = sc.loc[sc["quantity"] == col, "exponent"].iloc[0]
+        ax.loglog(blocks["n_spheres"], blocks[col], "o-", label=f"{lab}: ∝ N^{b:.2f}")
+    nn = np.array([blocks["n_spheres"].min(), blocks["n_spheres"].max()], float)
+    t0 = float(blocks["newton_s_per_it"].iloc[0])
+    ax.loglog(nn, t0 * (nn / nn[0]) ** 1.3, "k:", lw=0.8, label="N^1.3 (target)")
+    ax.set_xlabel("spheres N (FCC block)")
+    ax.set_ylabel("seconds per NR iteration")
+    ax.set_title("GEM: time per Newton–Raphson iteration against N", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, which="both")
+    fig.savefig(out / "scaling.png", dpi=130)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m gem.bench", description="GEM benchmarks → reports/bench/")
     ap.add_argument("--one", help=argparse.SUPPRESS)
@@ -351,69 +430,18 @@ def main(argv=None) -> int:
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     sizes = [int(s) for s in args.sizes.split(",") if s]
-    todo = cases(False, sizes)
+    todo = cases(sizes)
     if args.only:
         pre = args.only.split(",")
         todo = [c for c in todo if any(c["name"].startswith(p) for p in pre)]
-    jac = Path(tempfile.mkdtemp(prefix="gem-bench-jac-")) / "jacobian.npz"
-    largest = max(sizes) if sizes else None
-    rows = []
-    base = baseline_rss_mb()
-    print(f"baseline RSS (imports only): {base:.0f} MB", file=sys.stderr)
-    for c in todo:
-        if c["kind"] == "block" and c["m"] == largest and not args.no_experiment:
-            c["dump"] = str(jac)
-        print(f"running {c['name']} …", file=sys.stderr, flush=True)
-        r = run_in_subprocess(c, args.timeout)
-        r["baseline_rss_mb"] = base
-        rows.append(r)
-        print(f"  {r['case']}: {r.get('stages', '?')} stages, {r.get('nr_iterations', '?')} NR iterations, "
-              f"{r.get('wall_s', float('nan')):.2f} s, {1e3 * r.get('s_per_iteration', float('nan')):.2f} ms/iteration "
-              f"(solve {1e3 * r.get('solve_s_per_it', float('nan')):.2f} ms), peak RSS {r.get('peak_rss_mb', float('nan')):.0f} MB, "
-              f"{r.get('end_reason', '')}", file=sys.stderr, flush=True)
-    df = pd.DataFrame(rows)
-    df.to_csv(out / "gem.csv", index=False, float_format="%.6g")
-
-    blocks = df[df["case"].str.startswith("fccblock")].dropna(subset=["nr_iterations"]) if "nr_iterations" in df else df.iloc[0:0]
-    if len(blocks) >= 2:
-        srows = []
-        for col in ("s_per_iteration", "newton_s_per_it", "evaluate_s_per_it", "jacobian_s_per_it", "solve_s_per_it"):
-            b, a = fit_exponent(blocks["n_spheres"], blocks[col])
-            srows.append({"quantity": col, "exponent": b, "prefactor_s": a,
-                          "sizes": " ".join(str(int(v)) for v in blocks["n_spheres"])})
-        # the part that is not the sparse solve
-        rest = blocks["newton_s_per_it"] - blocks["solve_s_per_it"]
-        b, a = fit_exponent(blocks["n_spheres"], rest)
-        srows.append({"quantity": "newton_s_per_it minus solve", "exponent": b, "prefactor_s": a,
-                      "sizes": " ".join(str(int(v)) for v in blocks["n_spheres"])})
-        sc = pd.DataFrame(srows)
-        sc.to_csv(out / "scaling.csv", index=False, float_format="%.6g")
-        print(sc.to_string(index=False), file=sys.stderr)
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(6.8, 4.8), constrained_layout=True)
-        for col, lab in (("s_per_iteration", "whole run / NR iterations"), ("newton_s_per_it", "Newton (solve_stage) / NR iterations"),
-                         ("solve_s_per_it", "sparse solve (splu)"), ("jacobian_s_per_it", "Jacobian assembly"),
-                         ("evaluate_s_per_it", "force evaluation")):
-            b = sc.loc[sc["quantity"] == col, "exponent"].iloc[0]
-            ax.loglog(blocks["n_spheres"], blocks[col], "o-", label=f"{lab}: ∝ N^{b:.2f}")
-        nn = np.array([blocks["n_spheres"].min(), blocks["n_spheres"].max()], float)
-        t0 = float(blocks["s_per_iteration"].iloc[0])
-        ax.loglog(nn, t0 * (nn / nn[0]) ** 1.3, "k:", lw=0.8, label="N^1.3 (target)")
-        ax.set_xlabel("spheres N (FCC block)")
-        ax.set_ylabel("seconds per NR iteration")
-        ax.set_title("GEM: time per Newton–Raphson iteration against N", fontsize=9)
-        ax.legend(fontsize=7)
-        ax.grid(alpha=0.3, which="both")
-        fig.savefig(out / "scaling.png", dpi=130)
-        plt.close(fig)
-
-    if jac.is_file() and not args.no_experiment:
-        print("sparse-solver experiment on the largest case's last Jacobian:", file=sys.stderr)
-        solver_experiment(jac, jac.with_suffix(".rhs.npy"), out / "solver_experiment.csv")
+    with tempfile.TemporaryDirectory(prefix="gem-bench-jac-") as jdir:
+        rows, saved = run_cases(todo, sizes, Path(jdir), args)
+        df = pd.DataFrame(rows)
+        df.to_csv(out / "gem.csv", index=False, float_format="%.6g")
+        scaling(df, out)
+        if saved and not args.no_experiment:
+            print("sparse-solver experiment on saved Jacobians (the last linear system of each run):", file=sys.stderr)
+            solver_experiment(saved, out / "solver_experiment.csv")
     return 0
 
 

@@ -57,7 +57,8 @@ def _run_one(job: tuple[str, list[str], str]) -> str:
     return out_dir
 
 
-def run_all(runs_dir: Path, *, fcc: bool = True, random: bool = True, workers: int = 2, reuse: bool = False) -> dict:
+def run_all(runs_dir: Path, *, fcc: bool = True, random: bool = True, extend: int = 0, workers: int = 2,
+            reuse: bool = False) -> dict:
     """Run the paper's cases into ``runs_dir``; returns {case: run path}."""
     jobs = []
     if fcc:
@@ -65,9 +66,11 @@ def run_all(runs_dir: Path, *, fcc: bool = True, random: bool = True, workers: i
             jobs.append((str(SCENES / "fcc14.toml"), [f"loading.mu_sigma={mu}"], str(runs_dir / f"fcc14_mu{mu:+.1f}")))
     if random:
         jobs.append((str(SCENES / "random141.toml"), [], str(runs_dir / "random141")))
+        if extend:
+            jobs.append((str(SCENES / "random141.toml"), [f"loading.max_stages={extend}"], str(runs_dir / "random141_long")))
     todo = [j for j in jobs if not (reuse and (Path(j[2]) / "meta.json").is_file())]
     # random141 is the long one: start it first
-    todo.sort(key=lambda j: "random141" not in j[2])
+    todo.sort(key=lambda j: ("random141_long" not in j[2], "random141" not in j[2]))
     if todo:
         with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo)))) as ex:
             for done in ex.map(_run_one, todo):
@@ -205,7 +208,87 @@ def random_summary(run) -> dict:
         "wall_s": float(run.meta.get("wall_s", float("nan"))),
         "total_iterations": int(run.meta.get("total_iterations", -1)),
         "rattlers": " ".join(str(i) for i in run.meta.get("model", {}).get("rattlers", [])),
+        "regularised_linear_solves": int(run.meta.get("model", {}).get("regularised_linear_solves", -1)),
+        "max_drop_n_sliding": int(-st["n_sliding"].diff().min()) if len(st) > 1 else 0,
+        "max_drop_stage": int(st["stage"].iloc[int(np.argmin(st["n_sliding"].diff().fillna(0).to_numpy()))]) if len(st) > 1 else -1,
+        "max_jump_ratio": float(st["jump_ratio"].max()) if "jump_ratio" in st else float("nan"),
+        "total_ex_last": float(last["ex"]),
+        "total_ex_min": float(st["ex"].min()),
+        "stage_total_ex_turns_negative": int(st.loc[st["ex"] < 0, "stage"].iloc[0]) if (st["ex"] < 0).any() else -1,
     }
+
+
+# ------------------------------------------- independent check: linear elasticity
+
+def linear_fcc14(mu_sigma: float, *, d=0.02, kn=142.2, kt=99.54, friction_deg=25.0, p0=5.0, increment=0.06,
+                 n_iso_stages=84) -> dict:
+    """Small-strain, linear-elastic fcc14 (no GEM code: a 14-sphere stiffness built here
+    from the same contact law), loaded like the scene. Returns the pre-slip slope of
+    τoct/p against γoct and the first slip (Δσz, τoct/p, stage, contacts): what GEM must
+    give before any slip, up to geometric nonlinearity and the stage quantisation."""
+    import math
+
+    h = d / math.sqrt(2.0)
+    X = np.array([(sx * h, sy * h, sz * h) for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)]
+                 + [(-h, 0, 0), (h, 0, 0), (0, -h, 0), (0, h, 0), (0, 0, -h), (0, 0, h)], float)
+    n = 14
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n) if abs(np.linalg.norm(X[j] - X[i]) - d) < 1e-9 * d]
+    K = np.zeros((6 * n, 6 * n))
+    ops = []
+    for i, j in pairs:
+        l = X[j] - X[i]
+        nn = l / np.linalg.norm(l)
+        N = np.array([[0, -nn[2], nn[1]], [nn[2], 0, -nn[0]], [-nn[1], nn[0], 0]])
+        B = np.zeros((3, 6 * n))
+        B[:, 6 * i:6 * i + 3], B[:, 6 * j:6 * j + 3] = -np.eye(3), np.eye(3)
+        B[:, 6 * i + 3:6 * i + 6], B[:, 6 * j + 3:6 * j + 6] = N, N
+        D = kn * np.outer(nn, nn) + kt * (np.eye(3) - np.outer(nn, nn))
+        K += B.T @ D @ B
+        ops.append((B, D, l, nn))
+    free = np.array([6 * i + k for i in range(8, 14) for k in range(6)])
+    fixed = np.setdiff1d(np.arange(6 * n), free)
+    V = (2 * h) ** 3
+
+    def state(E):
+        q = np.zeros(6 * n)
+        for b in range(8):
+            q[6 * b:6 * b + 3] = -E * X[b]
+        q[free] = np.linalg.solve(K[np.ix_(free, free)], -K[np.ix_(free, fixed)] @ q[fixed])
+        S = np.zeros((3, 3))
+        fnt = []
+        for B, D, l, nn in ops:
+            f = -D @ (B @ q)
+            S += np.outer(f, l)
+            fn = f @ nn
+            fnt.append((fn, np.linalg.norm(f - fn * nn)))
+        return S / V, np.array(fnt)
+
+    M = np.column_stack([np.diag(state(np.eye(3)[k])[0]) for k in range(3)])
+    e_iso = np.linalg.solve(M, np.full(3, p0))
+    dz = 1.0
+    dy = -dz * (3.0 + mu_sigma) / (3.0 - mu_sigma)
+    dx = dy + (1.0 + mu_sigma) * (dz - dy) / 2.0
+    ds = np.array([dx, dy, dz])
+    de = np.linalg.solve(M, ds)
+    tan_phi = math.tan(math.radians(friction_deg))
+    gam = math.sqrt(float(np.sum((de - de.mean()) ** 2)) / 3.0)
+    tau = math.sqrt(float(np.sum((ds - ds.mean()) ** 2)) / 3.0)
+
+    def excess(t):
+        F = state(e_iso + t * de)[1]
+        return F[:, 1] - tan_phi * F[:, 0]
+
+    lo, hi = 0.0, 3.0 * p0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if excess(mid).max() > 0 else (mid, hi)
+    sig = p0 + hi * ds
+    p = sig.mean()
+    ex = excess(hi)
+    return {"slope": tau / p0 / gam, "first_slip_dsz": hi,
+            "first_slip_ratio": math.sqrt(float(np.sum((sig - p) ** 2)) / 3.0) / p,
+            "first_slip_stage": n_iso_stages + math.ceil(hi / increment - 1e-12),
+            "first_slip_n": int(np.sum(ex > -1e-9 * kn * d))}
 
 
 # ------------------------------------------------------------------------ figures
@@ -217,74 +300,156 @@ def _mark(ax, x, y, n, colour, label=None):
                    label=label)
 
 
-def _end(ax, x, y, colour, text=None):
+def _mark_contacts(ax, x, y, nc, colour, size=28, alpha=1.0):
+    """Stages where contacts open (▽) or close (△) — kinks that are not slips."""
+    d = np.diff(nc, prepend=nc[0])
+    for k, m in ((d < 0, "v"), (d > 0, "^")):
+        if k.any():
+            ax.scatter(x[k], y[k], marker=m, s=size, color=colour, edgecolors="k", linewidths=0.4, zorder=4, alpha=alpha)
+
+
+def _end(ax, x, y, colour, text=None, offset=(4, 4), ha="left"):
     ax.plot([x], [y], marker="X", ms=9, color=colour, mec="k", mew=0.6, zorder=5)
     if text:
-        ax.annotate(text, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color=colour)
+        ax.annotate(text, (x, y), textcoords="offset points", xytext=offset, fontsize=7, color=colour, ha=ha)
+
+
+def end_label(run) -> str:
+    reason = run.meta.get("end_reason", "")
+    if reason == "loss_of_stability":
+        return "no equilibrium at the next stage"
+    if reason == "path_complete":
+        return "last target (next needs σ < 0)"
+    return reason
 
 
 def fig3(runs: dict, path: Path) -> None:
-    fig, ax = plt.subplots(figsize=(8.5, 6.0), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(9.0, 6.4), constrained_layout=True)
+    inset = ax.inset_axes([0.40, 0.08, 0.30, 0.36])
     cmap = plt.get_cmap("viridis")
     for i, mu in enumerate(MU_SIGMAS):
         r = runs[f"fcc14_mu{mu:+.1f}"]
         s = shear_part(r.stages)
         c = cmap(0.9 * i / (len(MU_SIGMAS) - 1))
-        ax.plot(s["dgamma_oct"], s["stress_ratio"], "-", color=c, lw=1.4, label=f"μσ = {mu:+g}")
-        _mark(ax, s["dgamma_oct"].to_numpy(), s["stress_ratio"].to_numpy(), s["n_slip_onsets"].to_numpy(), c)
-        _end(ax, s["dgamma_oct"].iloc[-1], s["stress_ratio"].iloc[-1], c, f"stage {int(s['stage'].iloc[-1])}")
+        x, y = s["dgamma_oct"].to_numpy(), s["stress_ratio"].to_numpy()
+        for a in (ax, inset):
+            a.plot(x, y, "-", color=c, lw=1.4, label=f"μσ = {mu:+g}" if a is ax else None)
+            _mark(a, x, y, s["n_slip_onsets"].to_numpy(), c)
+            _mark_contacts(a, x, y, s["n_contacts"].to_numpy(), c)
+        off, ha = {0.5: ((-8, 7), "right"), 1.0: ((6, -12), "left")}.get(mu, ((4, 4), "left"))
+        _end(ax, x[-1], y[-1], c, f"stage {int(s['stage'].iloc[-1])}: {end_label(r)}", offset=off, ha=ha)
+    inset.set_xlim(0, 1.4e-4)
+    inset.set_ylim(0, 0.42)
+    inset.set_title("first slips (zoom)", fontsize=7)
+    inset.tick_params(labelsize=6)
+    inset.ticklabel_format(axis="x", style="sci", scilimits=(-3, 3))
+    inset.xaxis.get_offset_text().set_fontsize(6)
+    inset.grid(alpha=0.3)
     ax.scatter([], [], s=50, facecolors="none", edgecolors="k", label="slip onsets (area ∝ contacts)")
+    ax.scatter([], [], marker="v", s=28, color="grey", edgecolors="k", linewidths=0.4, label="contacts open (▽) / close (△)")
     ax.plot([], [], "X", color="grey", mec="k", ms=9, ls="none", label="path end (last converged stage)")
     ax.set_xlabel(GAMMA_LABEL)
     ax.set_ylabel("τoct / p")
-    ax.set_xlim(left=0)
+    ax.set_xlim(0, 1.25 * max(shear_part(runs[f"fcc14_mu{mu:+.1f}"].stages)["dgamma_oct"].max() for mu in MU_SIGMAS))
     ax.set_ylim(bottom=0)
     ax.set_title("Fig. 3 (GEM): fcc14, constant p = 5 kgf/cm², Δσz = 0.06 kgf/cm²\n" + FCC_NOTE, fontsize=8.5)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=7.5, loc="lower right")
     ax.grid(alpha=0.3)
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
 
-def fig4(run, path: Path) -> None:
+def _long_label(long) -> str:
+    return (f"continued: --set loading.max_stages={long.meta['scene']['loading']['max_stages']} "
+            f"(end: stage {int(long.stages['stage'].iloc[-1])}, {long.meta['end_reason']})")
+
+
+def fig4(run, path: Path, long=None) -> None:
+    """σz against γoct; ``long``: the same scene with a larger stage limit, drawn as the
+    continuation of the shipped path (grey)."""
     s = shear_part(run.stages)
-    fig, ax = plt.subplots(figsize=(8.5, 6.0), constrained_layout=True)
-    ax.plot(s["dgamma_oct"], s["sz"], "-", color="C0", lw=1.3, label="GEM")
-    _mark(ax, s["dgamma_oct"].to_numpy(), s["sz"].to_numpy(), s["n_slip_onsets"].to_numpy(), "C3",
-          "slip onsets (area ∝ contacts)")
-    _end(ax, s["dgamma_oct"].iloc[-1], s["sz"].iloc[-1], "C0", f"end: stage {int(s['stage'].iloc[-1])} ({run.meta['end_reason']})")
-    ax.set_xlabel(GAMMA_LABEL + ", from the isotropic state")
+    fig, (ax, low) = plt.subplots(2, 1, figsize=(8.5, 7.4), constrained_layout=True, sharex=True,
+                                  gridspec_kw={"height_ratios": [3, 1]})
+    if long is not None:
+        sl = shear_part(long.stages)
+        xl = sl["dgamma_oct"].to_numpy()
+        ax.plot(xl, sl["sz"], "-", color="0.55", lw=1.0, zorder=1, label=_long_label(long))
+        _mark(ax, xl, sl["sz"].to_numpy(), sl["n_slip_onsets"].to_numpy(), "0.45")
+        _end(ax, xl[-1], sl["sz"].iloc[-1], "0.45")
+    x = s["dgamma_oct"].to_numpy()
+    ax.plot(x, s["sz"], "-", color="C0", lw=1.6, zorder=2,
+            label=f"GEM, shipped scene (loading.max_stages = {run.meta['scene']['loading']['max_stages']})")
+    _mark(ax, x, s["sz"].to_numpy(), s["n_slip_onsets"].to_numpy(), "C3", "slip onsets (area ∝ contacts)")
+    _mark_contacts(ax, x, s["sz"].to_numpy(), s["n_contacts"].to_numpy(), "C7", size=12, alpha=0.6)
+    ax.scatter([], [], marker="v", s=12, color="C7", edgecolors="k", linewidths=0.4, label="contacts open (▽) / close (△)")
+    _end(ax, x[-1], s["sz"].iloc[-1], "C0", f"end: stage {int(s['stage'].iloc[-1])} ({run.meta['end_reason']})",
+         offset=(8, -10), ha="left")
+    ax.plot([], [], "X", color="grey", mec="k", ms=9, ls="none", label="path end (last converged stage)")
     ax.set_ylabel("σz (kgf/cm², compression positive)")
     ax.set_xlim(left=0)
     ax.set_title("Fig. 4 (GEM): random141, σx = σy = 2 kgf/cm², Δσz = 0.006 kgf/cm² (generated packing, seed 1)", fontsize=9)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=7.5, loc="lower right")
     ax.grid(alpha=0.3)
+    src = shear_part(long.stages) if long is not None else s
+    xs = src["dgamma_oct"].to_numpy()
+    low.vlines(xs, 0, src["n_slip_onsets"], color="C3", lw=1.0)
+    low.set_ylabel("slip onsets / stage", color="C3", fontsize=8)
+    tw = low.twinx()
+    tw.plot(xs, src["n_sliding"], color="k", lw=0.9, label="sliding contacts")
+    tw.plot(xs, src["n_contacts"], color="C7", lw=0.9, ls="--", label="contacts")
+    tw.set_ylabel("contacts", fontsize=8)
+    tw.set_ylim(bottom=0)
+    tw.legend(fontsize=7, loc="center right")
+    if long is not None:
+        low.axvline(x[-1], color="C0", lw=0.8, ls=":")
+    low.set_xlabel(GAMMA_LABEL + ", from the isotropic state")
+    low.grid(alpha=0.3)
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
 
-def fig5(run, path: Path) -> None:
+def fig5(run, path: Path, long=None) -> None:
+    """(a) strains from the isotropic state (the shear path's origin); (b) the total
+    boundary strain from the stress-free touching state (consolidation included) — the
+    sign of εx depends on that choice of origin. ``long`` as in :func:`fig4` (thin lines)."""
     s = shear_part(run.stages)
-    fig, ax = plt.subplots(figsize=(8.5, 6.0), constrained_layout=True)
-    n = s["n_slip_onsets"].to_numpy()
-    for col, lab, c in (("dex", "εx", "C3"), ("dey", "εy", "C2"), ("dez", "εz", "C0")):
-        x = s[col].to_numpy()
-        ax.plot(x, s["sz"], "-", color=c, lw=1.3, label=lab)
-        _mark(ax, x, s["sz"].to_numpy(), n, c)
-        _end(ax, x[-1], s["sz"].iloc[-1], c)
-    ax.scatter([], [], s=50, facecolors="none", edgecolors="k", label="slip onsets (area ∝ contacts)")
-    ax.plot([], [], "X", color="grey", mec="k", ms=9, ls="none", label=f"path end (stage {int(s['stage'].iloc[-1])}, {run.meta['end_reason']})")
-    ax.axvline(0.0, color="k", lw=0.6)
-    ax.set_xlabel("boundary strain from the isotropic state (compression positive)")
-    ax.set_ylabel("σz (kgf/cm², compression positive)")
-    ax.set_title("Fig. 5 (GEM): random141, σz against εx, εy, εz", fontsize=9)
-    ax.legend(fontsize=8, loc="lower right")
-    ax.grid(alpha=0.3)
+    sl = shear_part(long.stages) if long is not None else None
+    fig, axes = plt.subplots(1, 2, figsize=(12.5, 5.8), constrained_layout=True, sharey=True)
+    comps = (("ex", "εx", "C3"), ("ey", "εy", "C2"), ("ez", "εz", "C0"))
+    for ax, prefix, xlabel in ((axes[0], "d", "(a) boundary strain from the isotropic state (compression positive)"),
+                               (axes[1], "", "(b) total boundary strain from the stress-free packing (compression positive)")):
+        if sl is not None:
+            for col, lab, c in comps:
+                xl = sl[prefix + col].to_numpy()
+                ax.plot(xl, sl["sz"], "-", color=c, lw=0.8, alpha=0.45)
+                _end(ax, xl[-1], sl["sz"].iloc[-1], c)
+            ax.plot([], [], "-", color="0.5", lw=0.8, label=_long_label(long))
+        for col, lab, c in comps:
+            x = s[prefix + col].to_numpy()
+            ax.plot(x, s["sz"], "-", color=c, lw=1.6, label=lab)
+            _mark(ax, x, s["sz"].to_numpy(), s["n_slip_onsets"].to_numpy(), c)
+            _end(ax, x[-1], s["sz"].iloc[-1], c)
+        ax.scatter([], [], s=50, facecolors="none", edgecolors="k", label="slip onsets (area ∝ contacts)")
+        ax.plot([], [], "X", color="grey", mec="k", ms=9, ls="none",
+                label=f"path end (stage {int(s['stage'].iloc[-1])}, {run.meta['end_reason']})")
+        ax.axvline(0.0, color="k", lw=0.6)
+        ax.set_xlabel(xlabel, fontsize=8.5)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7.5, loc="lower right")
+    axes[0].set_ylabel("σz (kgf/cm², compression positive)")
+    fig.suptitle("Fig. 5 (GEM): random141, σz against εx, εy, εz (σx = σy = 2 kgf/cm², generated packing)", fontsize=9.5)
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
 
 # --------------------------------------------------------------------------- main
+
+def _same_prefix(a: pd.DataFrame, b: pd.DataFrame) -> bool:
+    """The longer run repeats the shipped one stage by stage (same strains to 1e-12)."""
+    n = min(len(a), len(b))
+    cols = ["ex", "ey", "ez", "n_sliding"]
+    return bool(np.allclose(a[cols].iloc[:n].to_numpy(float), b[cols].iloc[:n].to_numpy(float), rtol=0, atol=1e-12))
+
 
 def _wait_for(path: Path, timeout_s: float) -> bool:
     t0 = time.monotonic()
@@ -302,6 +467,8 @@ def main(argv=None) -> int:
     ap.add_argument("-o", "--output", default=str(OUT))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--skip-random", action="store_true", help="fcc14 only (Fig. 3)")
+    ap.add_argument("--extend", type=int, default=2000,
+                    help="also run random141 with loading.max_stages=N and draw it as the continuation (0: off)")
     ap.add_argument("--wait", type=float, default=0.0, help="seconds to wait for the random141 packing to appear")
     args = ap.parse_args(argv)
     out = Path(args.output)
@@ -314,14 +481,19 @@ def main(argv=None) -> int:
         random = False
     try:
         t0 = time.perf_counter()
-        paths = run_all(runs_dir, random=random, workers=args.workers, reuse=args.reuse)
+        paths = run_all(runs_dir, random=random, extend=args.extend, workers=args.workers, reuse=args.reuse)
         print(f"runs done in {time.perf_counter() - t0:.1f} s ({runs_dir})", file=sys.stderr)
         runs = {k: load(v) for k, v in paths.items()}
         rows = [fcc_summary(runs[f"fcc14_mu{mu:+.1f}"]) for mu in MU_SIGMAS]
+        for r in rows:
+            lin = linear_fcc14(r["mu_sigma"])
+            r.update({"linear_slope": lin["slope"], "linear_first_slip_ratio": lin["first_slip_ratio"],
+                      "linear_first_slip_stage": lin["first_slip_stage"], "linear_first_slip_n": lin["first_slip_n"]})
         fig3(runs, out / "fig3_fcc14.png")
+        long = runs.get("random141_long")
         if random:
-            fig4(runs["random141"], out / "fig4_random141.png")
-            fig5(runs["random141"], out / "fig5_random141.png")
+            fig4(runs["random141"], out / "fig4_random141.png", long)
+            fig5(runs["random141"], out / "fig5_random141.png", long)
         fcc = pd.DataFrame(rows)
         fcc.to_csv(out / "summary_fcc14.csv", index=False, float_format="%.6g")
         pd.set_option("display.width", 250)
@@ -330,8 +502,12 @@ def main(argv=None) -> int:
         for r in rows:
             print(f"{r['case']}: {r['end_detail']}")
         if random:
-            rs = random_summary(runs["random141"])
-            pd.DataFrame([rs]).to_csv(out / "summary_random141.csv", index=False, float_format="%.6g")
+            rs = [random_summary(runs["random141"])]
+            if long is not None:
+                rs.append(random_summary(long))
+                rs[-1]["case"] = f"random141 max_stages={args.extend}"
+                rs[-1]["same_path_as_shipped"] = bool(_same_prefix(runs["random141"].stages, long.stages))
+            pd.DataFrame(rs).to_csv(out / "summary_random141.csv", index=False, float_format="%.6g")
             print(json.dumps(rs, indent=1))
     finally:
         if not args.runs:

@@ -91,11 +91,12 @@ def generalised_forces(pairs, state, n: int, rotations: bool) -> np.ndarray:
 def stiffness(pairs, state, n: int, rotations: bool) -> sp.csr_matrix:
     """K (6n×6n) with dF = −K dq: Σ_c Bᵀ D B minus the rotating-normal term Bᵀ (fn/ℓ) P B_t."""
     B = _contact_B(state.normal, rotations)
-    Kc = np.einsum("mia,mij,mjb->mab", B, state.D, B)
+    BT = B.transpose(0, 2, 1)
+    Kc = BT @ (state.D @ B)          # batched matmul: ~20x faster than a 3-operand einsum
     if np.any(state.geo):
         Bt = _contact_B(state.normal, False)
         P = np.eye(3)[None] - state.normal[:, :, None] * state.normal[:, None, :]
-        Kc -= np.einsum("mia,mij,mjb->mab", B, state.geo[:, None, None] * P, Bt)
+        Kc -= BT @ ((state.geo[:, None, None] * P) @ Bt)
     keep = state.active
     idx = _dof_index(pairs)[keep]
     rows = np.repeat(idx, 12, axis=1).ravel()

@@ -230,7 +230,11 @@ def solve_stage(prob: Problem, eq: Equilibrium, target: np.ndarray, *, deadline:
         if not converged:
             return StageResult(False, it, float(residual) if np.isfinite(residual) else 1e300, reason)
         jump = np.max(np.abs(strain - eq.strain - predicted))
-        jump_ratio = jump / max(np.max(np.abs(predicted)), 1e-300)
+        # scale: the tangent's prediction, floored by the secant estimate (relative stress
+        # step × current strain) so that a step the tangent predicts as ~0 is not a "snap"
+        W0, _ = _weights(prob, eq.strain)
+        secant = np.max(np.abs(target - eq.Q / W0)) / prob.p_scale * np.max(np.abs(eq.strain))
+        jump_ratio = jump / max(np.max(np.abs(predicted)), secant, 1e-300)
         if jump_ratio > prob.jump_factor:
             # the equilibrium found is not the continuation of the last one: a snap-through
             # (past a limit point under stress control), i.e. no quasi-static path to it
