@@ -210,13 +210,15 @@ def test_committed_tolerance_file_is_complete():
     """Problem: load reference_runs/tolerances.toml. Answer: it parses; gem_vs_gem bounds
     the pre-slip relative strain differences by 1e-9 and dem_vs_gem the first-slip stage
     difference by 1 increment; every entry carries a justification (load_tolerances
-    refuses an entry without one) and every dem_vs_gem entry is marked provisional."""
+    refuses an entry without one) and, now that the DEM bounds were set from measured runs,
+    none is marked provisional and each quotes its measurement."""
     t = load_tolerances()
     assert t["gem_vs_gem"]["pre_slip"]["*_rel_max"]["max"] == 1e-9
     assert t["dem_vs_gem"]["slip"]["first_slip_stage_diff"]["max"] == 1
     for part, entries in t["dem_vs_gem"].items():
         if isinstance(entries, dict):
-            assert all(e.get("provisional") for e in entries.values()), part
+            assert not any(e.get("provisional") for e in entries.values()), part
+            assert all("measured" in e["justification"] for e in entries.values()), part
 
 
 def test_tolerance_without_justification_is_bad_input(tmp_path):
