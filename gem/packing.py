@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from gem.errors import BadInput
 
@@ -63,40 +63,53 @@ def contact_pairs(pos, radius, tol: float = 0.0):
     return pairs[keep], overlap[keep]
 
 
-def find_rattlers(pos, radius, boundary, tol: float = 1e-9) -> np.ndarray:
-    """Internal spheres that cannot be held: fewer than 4 contacts, or all contact normals
-    within one open hemisphere (then no set of compressive forces balances).
+def cage_margin(normals) -> float:
+    """How well a set of unit contact normals encloses a sphere.
 
-    Four is the least number of frictional point contacts that can hold a sphere in 3-D
-    against an arbitrary load; with fewer, the stiffness has zero-energy modes.
+    The distance from the origin to the boundary of the convex hull of the normals,
+    positive when the origin is strictly inside (the normals are in no closed
+    hemisphere, so some strictly positive normal forces balance each other and no
+    translation can move the sphere away from all its neighbours), <= 0 otherwise.
+    Fewer than 4 normals, or coplanar ones, cannot enclose the origin: returns -inf.
     """
-    pos = np.asarray(pos, float)
-    pairs, _ = contact_pairs(pos, radius, tol)
+    normals = np.asarray(normals, float).reshape(-1, 3)
+    if len(normals) < 4:
+        return -math.inf
+    try:
+        hull = ConvexHull(normals)
+    except QhullError:  # coplanar / degenerate: the hull has no interior
+        return -math.inf
+    # Qhull facet equations a·x + b <= 0 inside, |a| = 1, so -b is the origin's distance.
+    return float(np.min(-hull.equations[:, 3]))
+
+
+def find_rattlers(pos, radius, boundary, overlap_tol: float = 1e-9, min_margin: float = -1e-12) -> np.ndarray:
+    """Ids of internal spheres that their contacts cannot hold (rattlers), ascending.
+
+    An internal sphere is a rattler when it has fewer than 4 contacts, or when
+    ``cage_margin`` of its unit contact normals (centre -> neighbour) is <= ``min_margin``.
+    The default (just below 0) flags normals in one OPEN hemisphere: then some direction
+    moves the sphere off every neighbour and no contact forces can hold it. Normals in a
+    closed hemisphere (e.g. the fcc14 face spheres, whose corner contacts lie in the face
+    plane) can still be held by friction, so they are not rattlers here; the random
+    packing generator asks for a positive margin (strictly caged) instead. Contacts as in
+    ``contact_pairs(pos, radius, overlap_tol)``; boundary spheres are never rattlers
+    (their motion is prescribed).
+    """
+    pos = np.asarray(pos, float).reshape(-1, 3)
+    boundary = np.asarray(boundary, bool).ravel()
+    pairs, _ = contact_pairs(pos, radius, overlap_tol)
     out = []
-    for i in np.flatnonzero(~np.asarray(boundary)):
+    for i in np.flatnonzero(~boundary):
         nbr = np.concatenate([pairs[pairs[:, 0] == i, 1], pairs[pairs[:, 1] == i, 0]])
         if len(nbr) < 4:
             out.append(i)
             continue
-        normals = pos[nbr] - pos[i]
-        normals /= np.linalg.norm(normals, axis=1)[:, None]
-        if _in_open_hemisphere(normals):
+        nrm = pos[nbr] - pos[i]
+        nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+        if cage_margin(nrm) <= min_margin:
             out.append(i)
-    return np.array(out, dtype=int)
-
-
-def _in_open_hemisphere(normals: np.ndarray) -> bool:
-    """True if some direction u has u·n > 0 for every normal (an LP feasibility test)."""
-    from scipy.optimize import linprog
-
-    # maximise t subject to n_k·u >= t, -1 <= u <= 1: the normals fit in an open
-    # hemisphere exactly when the optimum t is positive.
-    m = len(normals)
-    c = np.zeros(4)
-    c[3] = -1.0
-    a_ub = np.hstack([-normals, np.ones((m, 1))])
-    res = linprog(c, A_ub=a_ub, b_ub=np.zeros(m), bounds=[(-1, 1)] * 3 + [(None, 1)], method="highs")
-    return bool(res.status == 0 and -res.fun > 1e-9)
+    return np.array(out, dtype=np.intp)
 
 
 def fcc14(diameter: float = 0.02) -> Packing:

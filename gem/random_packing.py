@@ -50,6 +50,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from gem.packing import cage_margin, contact_pairs, find_rattlers  # noqa: F401
 from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
 
 # --- generation constants (why these values: see comments) ----------------------------
@@ -74,81 +75,15 @@ SHELL_CORE_RULE = ("internal = the n_internal spheres whose centres are nearest 
                    "all centres in the Chebyshev distance max_k |x_k - c_k| (a cubic core, like the "
                    "cell), ties broken by smaller id; the rest boundary")
 
-RATTLER_RULE = ("internal sphere with fewer than 4 contacts (overlap > 0), or whose unit contact normals "
-                "all lie in one closed hemisphere (the origin is not strictly inside their convex hull)")
+RATTLER_RULE = ("internal sphere with fewer than 4 contacts, or whose unit contact normals all lie in one "
+                "open hemisphere (gem.packing.find_rattlers); the generator demands more: every internal "
+                "sphere strictly caged (origin inside the normals' hull by a margin of 1e-3)")
 
 
 # --- contacts and rattlers --------------------------------------------------------------
 
-def contact_pairs(pos, radius, tol: float = 0.0):
-    """Contacts of a packing: pairs (i<j) with overlap ri+rj-|xj-xi| > -tol*(ri+rj).
-
-    ``tol = 0`` counts strictly positive overlaps only (SPEC §2: overlap > 0 is a contact);
-    a positive ``tol`` also counts near-contacts with a gap up to tol*(ri+rj).
-    Returns ``(pairs (m,2) int, overlaps (m,))``, pairs sorted lexicographically so the
-    result does not depend on the k-d tree's traversal order.
-    """
-    pos = np.asarray(pos, float).reshape(-1, 3)
-    radius = np.asarray(radius, float).ravel()
-    if len(radius) < 2:
-        return np.zeros((0, 2), dtype=np.intp), np.zeros(0)
-    cut = 2.0 * radius.max() * (1.0 + max(tol, 0.0))
-    pairs = cKDTree(pos).query_pairs(cut, output_type="ndarray")
-    if len(pairs) == 0:
-        return np.zeros((0, 2), dtype=np.intp), np.zeros(0)
-    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
-    rsum = radius[pairs[:, 0]] + radius[pairs[:, 1]]
-    overlap = rsum - np.linalg.norm(pos[pairs[:, 1]] - pos[pairs[:, 0]], axis=1)
-    keep = overlap > -tol * rsum
-    return pairs[keep], overlap[keep]
-
-
-def cage_margin(normals) -> float:
-    """How well a set of unit contact normals encloses a sphere.
-
-    The distance from the origin to the boundary of the convex hull of the normals,
-    positive when the origin is strictly inside (the normals are in no closed
-    hemisphere, so some strictly positive normal forces balance each other and no
-    translation can move the sphere away from all its neighbours), <= 0 otherwise.
-    Fewer than 4 normals, or coplanar ones, cannot enclose the origin: returns -inf.
-    """
-    normals = np.asarray(normals, float).reshape(-1, 3)
-    if len(normals) < 4:
-        return -math.inf
-    try:
-        hull = ConvexHull(normals)
-    except QhullError:  # coplanar / degenerate: the hull has no interior
-        return -math.inf
-    # Qhull facet equations a·x + b <= 0 inside, |a| = 1, so -b is the origin's distance.
-    return float(np.min(-hull.equations[:, 3]))
-
-
-def find_rattlers(pos, radius, boundary, overlap_tol: float = 0.0, min_margin: float = 0.0) -> np.ndarray:
-    """Ids of internal spheres that their contacts cannot hold (rattlers), ascending.
-
-    Definition: an internal sphere is a rattler when it has fewer than 4 contacts, or
-    when all its contact normals lie in one closed hemisphere, i.e. ``cage_margin`` of its
-    unit normals (sphere centre -> neighbour centre) is <= ``min_margin``. Four is the
-    least number of point contacts that can enclose a sphere; normals in one hemisphere
-    leave a direction in which it can move off every neighbour. Contacts as in
-    ``contact_pairs(pos, radius, overlap_tol)``; boundary spheres are never rattlers
-    (their motion is prescribed).
-    """
-    pos = np.asarray(pos, float).reshape(-1, 3)
-    boundary = np.asarray(boundary, bool).ravel()
-    pairs, _ = contact_pairs(pos, radius, overlap_tol)
-    out = []
-    for i in np.flatnonzero(~boundary):
-        nbr = np.concatenate([pairs[pairs[:, 0] == i, 1], pairs[pairs[:, 1] == i, 0]])
-        if len(nbr) < 4:
-            out.append(i)
-            continue
-        nrm = pos[nbr] - pos[i]
-        nrm /= np.linalg.norm(nrm, axis=1)[:, None]
-        if cage_margin(nrm) <= min_margin:
-            out.append(i)
-    return np.array(out, dtype=np.intp)
-
+# contact_pairs, cage_margin and find_rattlers live in gem.packing (one implementation,
+# shared with the packing validation); re-exported here for the generator's callers.
 
 def shell_core_split(pos, n_internal: int) -> np.ndarray:
     """``boundary`` mask: all but the n_internal centres nearest the centroid (ties by id).

@@ -231,13 +231,16 @@ def test_three_contacts_is_a_rattler():
 
 def test_hemisphere_is_a_rattler():
     """Six contacts all with z > 0 (a hemispherical cup) cannot hold the sphere -> [0];
-    five on the equator plus one at the pole (closed hemisphere, margin 0) -> [0] too."""
+    five on the equator plus one at the pole (closed hemisphere, margin 0) can be held by
+    friction, so the validation's default (open hemisphere) does not flag it, while the
+    generator's strict cage (min_margin = 1e-3) does -> [0]."""
     cup = [(math.cos(a), math.sin(a), 0.3) for a in np.linspace(0, 2 * math.pi, 5, endpoint=False)] + [(0, 0, 1)]
     pos, r, b = _cage(cup)
     assert list(rp.find_rattlers(pos, r, b)) == [0]
     flat = [(math.cos(a), math.sin(a), 0.0) for a in np.linspace(0, 2 * math.pi, 5, endpoint=False)] + [(0, 0, 1)]
     pos, r, b = _cage(flat)
-    assert list(rp.find_rattlers(pos, r, b)) == [0]
+    assert list(rp.find_rattlers(pos, r, b)) == []
+    assert list(rp.find_rattlers(pos, r, b, min_margin=1e-3)) == [0]
 
 
 def test_boundary_spheres_are_never_rattlers():
