@@ -255,7 +255,33 @@ def solve_stage(prob: Problem, eq: Equilibrium, target: np.ndarray, *, deadline:
     return StageResult(True, it, float(residual), "", new, jump_ratio=float(jump_ratio))
 
 
+ITERATIVE_ABOVE = 20000  # unknowns; below, SuperLU is fastest (reports/bench/solver_experiment.csv)
+
+
+def _block_jacobi_bicgstab(J, rhs, prob: Problem):
+    """BiCGSTAB preconditioned by each sphere's own diagonal block (and the 3×3 block of
+    the boundary strains). SuperLU's fill grows as N^2.4 on these 3-D contact networks
+    (48 s for 47k unknowns); this converges in a few hundred cheap iterations (3 s).
+    Returns None when it does not converge, and the caller factorises instead."""
+    nf = prob.dofs.n_free
+    group = np.r_[prob.dofs.free // 6, np.full(3, -1)]
+    C = J.tocoo()
+    keep = group[C.row] == group[C.col]
+    P = sp.csc_matrix((C.data[keep], (C.row[keep], C.col[keep])), shape=J.shape)
+    try:
+        blocks = spla.splu(P)  # block diagonal: no fill
+    except RuntimeError:
+        return None
+    M = spla.LinearOperator(J.shape, blocks.solve)
+    x, info = spla.bicgstab(J, rhs, M=M, rtol=1e-12, atol=0.0, maxiter=5000)
+    return x if info == 0 and np.all(np.isfinite(x)) else None
+
+
 def _solve(J, rhs, prob: Problem):
+    if J.shape[0] > ITERATIVE_ABOVE:
+        x = _block_jacobi_bicgstab(J, rhs, prob)
+        if x is not None:
+            return x
     try:
         return spla.splu(J).solve(rhs)
     except RuntimeError:
