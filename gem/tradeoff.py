@@ -143,8 +143,9 @@ def run_setting(scene_path: Path, base_overrides, setting: Setting, cache: Path,
                    "stages": st[[c for c in KEEP if c in st]].to_dict("list")}
     rec.update(engine=setting.engine, knob=setting.knob, value=setting.value, overrides=list(setting.overrides),
                wall_s=statistics.median(walls), repeats=len(walls), key=key, version=version, cached=False)
-    cache.mkdir(parents=True, exist_ok=True)
-    entry.write_text(json.dumps(rec))
+    if rec["status"] == "ok":  # a crash is not a result: never cache it
+        cache.mkdir(parents=True, exist_ok=True)
+        entry.write_text(json.dumps(rec))
     return rec
 
 
@@ -156,11 +157,11 @@ def _shear(stages: dict) -> pd.DataFrame:
 def errors(rec: dict, ref: dict) -> dict:
     """Errors of one run against the reference, at equal target σz on the shear path."""
     out = {}
-    if rec.get("status") != "ok" or not rec["stages"]["stage"]:
-        return {"error_note": rec.get("status", "no stages")}
+    if rec.get("status") != "ok":
+        return {"error_note": rec.get("status", "?")}
     a, b = _shear(rec["stages"]), _shear(ref["stages"])
     if len(a) == 0 or len(b) == 0:
-        return {"error_note": "no shear stage"}
+        return {"error_note": f"no shear stage reached ({rec.get('end_reason')}): never reaches the reference"}
     lo, hi = max(a["target_sz"].min(), b["target_sz"].min()), min(a["target_sz"].max(), b["target_sz"].max())
     grid = b[(b["target_sz"] >= lo) & (b["target_sz"] <= hi)]
     for q in ("gamma_oct", "eps_v"):
@@ -307,8 +308,8 @@ def main(argv=None) -> int:
     if ratios:
         lines += ["## GEM : fastest DEM at equal error", "", md_table(pd.DataFrame(ratios)), ""]
     lines += ["## Every run", "", "`runs.csv` (tidy; cached by scene/settings/engine-version hash in `cache/`).", "",
-              md_table(df[["scene", "engine", "knob", "value", "status", "wall_s", "effort", ERROR, "eps_v_rel_max",
-                           "first_slip_ratio_rel", "end_ratio_rel"]].fillna("—"))]
+              md_table(df[["scene", "engine", "knob", "value", "end_reason", "wall_s", "effort", ERROR, "eps_v_rel_max",
+                           "first_slip_ratio_rel", "end_ratio_rel", "error_note"]].astype(object).fillna("—"))]
     (out / "README.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'README.md'}")
     return 0

@@ -423,8 +423,9 @@ def _check():
     elif steps >= S["max_steps_per_stage"]:
         write_stage_row(row, s, unb, steps, False)
         terr = ("max |sigma - T| = %.3g" % max(abs(s[j] - row[2 + j]) for j in range(3))) if DRIVE == "stress" else ""
-        end_path("stage_not_reached", "stage %d: unbalanced %.3g, %s after %d steps"
-                 % (row[0], unb, terr, steps))
+        unb_txt = ("%.3g" % unb) if math.isfinite(unb) else "undefined (no contact carries force)"
+        end_path("stage_not_reached", "stage %d: unbalanced %s, %s after %d steps"
+                 % (row[0], unb_txt, terr, steps))
         return
     if time.time() - T_START > TIME_LIMIT:
         write_stage_row(row, s, unb, steps, False)

@@ -8,7 +8,7 @@
 # contact:    kn = 142.2, kt = 99.54, friction = 25.0 deg
 # loading:    {"p0": 5.0, "iso_increment": 0.06, "path": "constant_p", "mu_sigma": 0.0, "increment": 0.06, "max_stages": 2000}
 # settings:   [yade] {"damping": 0.8, "timestep_factor": 0.2, "unbalanced_tol": 0.0001, "stress_tol": 0.0001, "servo_gain": 1.0, "check_interval": 50, "max_steps_per_stage": 200000, "max_strain": 0.2, "density": 2.65, "density_scaling": false, "timeout_s": 3600.0, "slip_eps": 0.001, "servo_modulus": 0.0, "progress_every": 50}
-# written by: gem-workbench 0.1.0 (gemwb export --engine yade), 2026-12-12T14:04:28+00:00
+# written by: gem-workbench 0.1.0 (gemwb export --engine yade), 2026-12-12T14:45:24+00:00
 #  Run:     yade -n -x yade_script.py        (working directory = this folder)
 #  Reads:   the packing CSV beside it (columns id,x,y,z,radius,role)
 #  Writes:  raw/stages.csv, raw/contacts.csv, raw/positions.csv, raw/end.json
@@ -428,8 +428,9 @@ def _check():
     elif steps >= S["max_steps_per_stage"]:
         write_stage_row(row, s, unb, steps, False)
         terr = ("max |sigma - T| = %.3g" % max(abs(s[j] - row[2 + j]) for j in range(3))) if DRIVE == "stress" else ""
-        end_path("stage_not_reached", "stage %d: unbalanced %.3g, %s after %d steps"
-                 % (row[0], unb, terr, steps))
+        unb_txt = ("%.3g" % unb) if math.isfinite(unb) else "undefined (no contact carries force)"
+        end_path("stage_not_reached", "stage %d: unbalanced %s, %s after %d steps"
+                 % (row[0], unb_txt, terr, steps))
         return
     if time.time() - T_START > TIME_LIMIT:
         write_stage_row(row, s, unb, steps, False)
