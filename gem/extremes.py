@@ -137,7 +137,9 @@ def describe(run) -> tuple[str, int]:
             return f"loss of stability before stage 1 ({m.get('end_detail', '')[:90]})", 0
         return f"loss of stability at τoct/p = {st['stress_ratio'].iloc[-1]:.4g} (stage {int(st['stage'].iloc[-1])})", n
     if reason in ("stage_not_reached", "strain_runaway"):
-        last = f"τoct/p = {st['stress_ratio'].iloc[-1]:.4g} (stage {int(st['stage'].iloc[-1])})" if n else "before stage 1"
+        if not n:
+            return f"{reason.replace('_', ' ')}: no stage recorded", 0
+        last = f"τoct/p = {st['stress_ratio'].iloc[-1]:.4g} (stage {int(st['stage'].iloc[-1])})"
         return f"{reason.replace('_', ' ')} after {last}", n
     slips = int(st["n_slip_onsets"].sum()) if n else 0
     return f"converged: {reason.replace('_', ' ')}, {n} stages, {slips} slip onsets, last τoct/p = {st['stress_ratio'].iloc[-1]:.4g}", n
