@@ -43,7 +43,6 @@ from __future__ import annotations
 import fnmatch
 import hashlib
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -79,13 +78,10 @@ def load_tolerances(path=None) -> dict:
     patterns (``"*_rel_max"``) and whose values are ``{max = x | min = x, justification = "…"}``.
     Returns the parsed dict with ``"_source"`` set to the file path.
     """
+    from gem.scene import read_toml
+
     path = Path(path) if path is not None else default_tolerances_path()
-    if not path.is_file():
-        raise BadInput("tolerance file does not exist", file=path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise BadInput(f"not valid TOML ({exc})", file=path) from None
+    data = read_toml(path, "tolerance file")
     check_tolerances(data, path)
     data["_source"] = str(path)
     return data
@@ -731,7 +727,6 @@ def md_table(df: pd.DataFrame) -> str:
     return "\n".join([head, sep] + body)
 
 
-_md_table = md_table   # the name gem.verify imports
 
 
 def write_report(comparison: Comparison, out_dir) -> Path:

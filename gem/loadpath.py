@@ -51,8 +51,3 @@ def stage_targets(scene) -> pd.DataFrame:
 def boundary_centre(packing) -> np.ndarray:
     """The reference centre c of the boundary strain: centroid of boundary reference positions."""
     return packing.pos[packing.boundary].mean(axis=0)
-
-
-def boundary_positions(ref_pos: np.ndarray, centre: np.ndarray, strain) -> np.ndarray:
-    """x_b = c + (I − E)(X_b − c), E = diag(εx, εy, εz), compression positive."""
-    return centre + (1.0 - np.asarray(strain, float)) * (ref_pos - centre)

@@ -273,16 +273,20 @@ def scene_from_dict(raw: dict, source: Path, overrides=()) -> Scene:
     return scene
 
 
-def load_scene(path, overrides=()) -> Scene:
-    """Read, override, validate. Raises :class:`BadInput` naming file, key and value."""
+def read_toml(path, what: str = "file") -> dict:
+    """Parse a TOML file; a missing or malformed file is :class:`BadInput` naming it."""
     path = Path(path)
     if not path.is_file():
-        raise BadInput("scene file does not exist", file=path)
+        raise BadInput(f"{what} does not exist", file=path)
     try:
-        raw = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise BadInput(f"not valid TOML ({exc})", file=path) from None
-    return scene_from_dict(raw, path, overrides)
+
+
+def load_scene(path, overrides=()) -> Scene:
+    """Read, override, validate. Raises :class:`BadInput` naming file, key and value."""
+    return scene_from_dict(read_toml(path, "scene file"), Path(path), overrides)
 
 
 def to_toml(data: dict) -> str:

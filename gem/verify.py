@@ -168,7 +168,7 @@ def write_index(report_dir: Path, profile: str, summary: Summary, results: list[
                 setup_problems: list[str]) -> Path:
     import pandas as pd
 
-    from gem.compare import _md_table
+    from gem.compare import md_table
 
     lines = ["# make verify", "",
              f"Profile **{profile}**: {PROFILES[profile]['coverage']}.", "",
@@ -185,7 +185,7 @@ def write_index(report_dir: Path, profile: str, summary: Summary, results: list[
                 "wall s", "effort/stage", "verdict"]
         df = df[[c for c in cols if c in df.columns]]
         df["case"] = [f"[{c}]({c}/engines/report.md)" for c in df["case"]]
-        lines += ["## Summary", "", _md_table(df), ""]
+        lines += ["## Summary", "", md_table(df), ""]
     lines += ["## Runs", "", "| case | engine | exit | wall s |", "|---|---|---|---|"]
     lines += [f"| {r.case.name} | {r.engine} | {r.returncode} | {r.wall_s:.1f} |" for r in results]
     if setup_problems or summary.failures:

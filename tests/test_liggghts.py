@@ -21,7 +21,9 @@ import pandas as pd
 import pytest
 
 import gem
+from conftest import write_scene
 from gem.engines import liggghts as L
+from gem.packing import Packing
 
 ROOT = Path(__file__).resolve().parents[1]
 FCC14 = ROOT / "reference_runs" / "scenes" / "fcc14.toml"
@@ -43,31 +45,12 @@ def _run(deck: Path) -> None:
 
 
 def _cube9(tmp_path: Path) -> Path:
+    """One internal sphere (id 8, radius R_IN) touching eight corner boundary spheres."""
     h = (R_IN + R_OUT) / math.sqrt(3.0)
-    rows = ["id,x,y,z,radius,role"]
-    k = 0
-    for sz in (-1, 1):
-        for sy in (-1, 1):
-            for sx in (-1, 1):
-                rows.append(f"{k},{sx * h!r},{sy * h!r},{sz * h!r},{R_OUT!r},boundary")
-                k += 1
-    rows.append(f"{k},0.0,0.0,0.0,{R_IN!r},internal")
-    (tmp_path / "cube9.csv").write_text("\n".join(rows) + "\n")
-    scene = tmp_path / "cube9.toml"
-    scene.write_text(f"""name = "cube9"
-[packing]
-file = "cube9.csv"
-[contact]
-kn = {KN!r}
-kt = {KT!r}
-friction_deg = {FRICTION!r}
-[loading]
-p0 = 1.0
-iso_increment = 0.5
-path = "isotropic"
-increment = 0.1
-""")
-    return scene
+    pos = [[sx * h, sy * h, sz * h] for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)] + [[0.0, 0.0, 0.0]]
+    packing = Packing(pos=np.array(pos), radius=np.array([R_OUT] * 8 + [R_IN]), boundary=np.array([True] * 8 + [False]))
+    return write_scene(tmp_path, packing, name="cube9", kn=KN, kt=KT, friction_deg=FRICTION, p0=1.0,
+                       iso_increment=0.5, path="isotropic", increment=0.1)
 
 
 @needs_liggghts

@@ -24,7 +24,9 @@ import pandas as pd
 import pytest
 
 import gem
+from conftest import write_scene
 from gem.engines import yade as Y
+from gem.packing import Packing
 
 ROOT = Path(__file__).resolve().parents[1]
 FCC14 = ROOT / "reference_runs" / "scenes" / "fcc14.toml"
@@ -38,32 +40,16 @@ L = R_IN + R_OUT
 
 
 def _octa7(tmp_path: Path, p0: float = 0.06, extra: str = "") -> Path:
-    rows = ["id,x,y,z,radius,role", f"0,0.0,0.0,0.0,{R_IN!r},internal"]
-    k = 1
+    """One internal sphere (id 0, radius R_IN) touching six boundary spheres on ±x, ±y, ±z."""
+    pos = [[0.0, 0.0, 0.0]]
     for axis in range(3):
         for sign in (-1.0, 1.0):
             xyz = [0.0, 0.0, 0.0]
             xyz[axis] = sign * L
-            rows.append(f"{k},{xyz[0]!r},{xyz[1]!r},{xyz[2]!r},{R_OUT!r},boundary")
-            k += 1
-    (tmp_path / "octa7.csv").write_text("\n".join(rows) + "\n")
-    scene = tmp_path / "octa7.toml"
-    scene.write_text(f"""name = "octa7"
-[packing]
-file = "octa7.csv"
-[contact]
-kn = {KN!r}
-kt = {KT!r}
-friction_deg = 25.0
-[loading]
-p0 = {p0!r}
-iso_increment = {p0!r}
-path = "isotropic"
-increment = 0.01
-[yade]
-{extra}
-""")
-    return scene
+            pos.append(xyz)
+    packing = Packing(pos=np.array(pos), radius=np.array([R_IN] + [R_OUT] * 6), boundary=np.array([False] + [True] * 6))
+    return write_scene(tmp_path, packing, name="octa7", kn=KN, kt=KT, friction_deg=25.0, p0=p0, iso_increment=p0,
+                       path="isotropic", increment=0.01, extra=f"[yade]\n{extra}\n")
 
 
 def _run_script(script: Path, timeout=120) -> subprocess.CompletedProcess:
