@@ -6,7 +6,7 @@ GEMWB := $(VENV)/bin/gemwb
 PROFILE ?= full
 export MPLBACKEND := Agg
 
-.PHONY: setup test verify reference bench tradeoff packings clean
+.PHONY: setup test lint lab docs verify reference bench tradeoff packings clean
 
 setup: $(VENV)/.installed
 	@bash .ci/install-engines
@@ -17,24 +17,39 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	@touch $@
 
-test: setup
+test: setup lint
 	$(PY) -m pytest -q
+
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check gem tests
+
+# the notebooks in JupyterLab from the venv (installs the [notebooks] extra on first use)
+lab: $(VENV)/.installed
+	@test -x $(VENV)/bin/jupyter-lab || $(PY) -m pip install -q -e '.[notebooks]'
+	$(VENV)/bin/jupyter-lab reports/notebooks
+
+# regenerate the scene-key tables of docs/formats.md from the schema
+docs: $(VENV)/.installed
+	$(PY) -m gem.core.scenedoc docs/formats.md
 
 packings: setup
 	$(GEMWB) pack fcc14 -o reference_runs/packings/fcc14.csv
 	$(GEMWB) pack random141 --seed 1 -o reference_runs/packings/random141.csv
+	$(GEMWB) pack fcc_block --cells 3 -o reference_runs/packings/fcc_block.csv
+	$(GEMWB) pack random --n 1000 --seed 1 -o reference_runs/packings/random1k.csv
+	$(GEMWB) pack random --n 10000 --seed 1 -o reference_runs/packings/random10k.csv  # ~4 min
 
 verify: setup
-	$(PY) -m gem.verify --profile $(PROFILE)
+	$(PY) -m gem.studies.verify --profile $(PROFILE)
 
 reference: setup
-	$(PY) -m gem.verify --profile $(PROFILE) --update-reference
+	$(PY) -m gem.studies.verify --profile $(PROFILE) --update-reference
 
 bench: setup
-	$(PY) -m gem.bench
+	$(PY) -m gem.studies.bench
 
 tradeoff: setup
-	$(PY) -m gem.tradeoff
+	$(PY) -m gem.studies.tradeoff
 
 clean:
 	rm -rf runs .pytest_cache

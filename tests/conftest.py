@@ -1,4 +1,5 @@
 """Shared fixtures: small scenes written to a temporary directory."""
+
 from __future__ import annotations
 
 import shutil
@@ -7,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gem.packing import Packing, write_packing
-from gem.scene import load_scene
+from gem.core.packing import Packing, write_packing
+from gem.core.scene import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "reference_runs" / "scenes"
@@ -16,9 +17,22 @@ FCC14 = SCENES / "fcc14.toml"
 RANDOM141 = SCENES / "random141.toml"
 
 
-def write_scene(tmp_path: Path, packing: Packing, *, name="test", kn=100.0, kt=70.0, friction_deg=25.0,
-                p0=1.0, iso_increment=0.25, path="triaxial", increment=0.05, max_stages=50,
-                mu_sigma=-1.0, extra: str = "") -> Path:
+def write_scene(
+    tmp_path: Path,
+    packing: Packing,
+    *,
+    name="test",
+    kn=100.0,
+    kt=70.0,
+    friction_deg=25.0,
+    p0=1.0,
+    iso_increment=0.25,
+    path="triaxial",
+    increment=0.05,
+    max_stages=50,
+    mu_sigma=-1.0,
+    extra: str = "",
+) -> Path:
     """A scene TOML + packing CSV in tmp_path; returns the scene path."""
     write_packing(packing, tmp_path / f"{name}.csv")
     text = f"""name = "{name}"
@@ -55,6 +69,7 @@ def rotated_octahedron(d: float = 1.0) -> Packing:
 def fcc14_scene():
     def make(*overrides):
         return load_scene(FCC14, list(overrides))
+
     return make
 
 

@@ -1,8 +1,9 @@
-"""gemwb compare (gem.compare, gem.report): issue 6 items 1, 2, 6.
+"""gemwb compare (gem.compare.metrics, gem.report.figures): issue 6 items 1, 2, 6.
 
 The GEM runs are fcc14, μσ = −1, cut at loading.max_stages = 40 (84 consolidation + 40
 shear stages, the first slip group at stage 108 inside): about one second each.
 """
+
 from __future__ import annotations
 
 import math
@@ -13,10 +14,11 @@ import pandas as pd
 import pytest
 
 from gem import cli
-from gem.compare import compare_runs, load_tolerances
-from gem.errors import BadInput
-from gem.records import CONTACT_COLUMNS, STAGE_COLUMNS
-from gem.rundir import read_run, write_run
+from gem.compare.metrics import compare_runs
+from gem.compare.tolerances import load_tolerances
+from gem.core.errors import BadInput
+from gem.core.records import CONTACT_COLUMNS, STAGE_COLUMNS
+from gem.core.rundir import read_run, write_run
 
 ROOT = Path(__file__).resolve().parents[1]
 FCC14 = ROOT / "reference_runs" / "scenes" / "fcc14.toml"
@@ -106,7 +108,9 @@ def test_different_scenes_are_refused(runs, tmp_path, capsys):
     """Problem: compare fcc14 μσ = −1 with fcc14 μσ = 0 (another load path: other targets).
     Answer: exit 2, one line naming the run directory and the key
     meta.scene.loading.mu_sigma; no report is written."""
-    other = gem_run(tmp_path / "mu0", "--set", "loading.mu_sigma=0", "--set", "loading.max_stages=2")
+    other = gem_run(
+        tmp_path / "mu0", "--set", "loading.mu_sigma=0", "--set", "loading.max_stages=2"
+    )
     rc = cli.main(["compare", str(runs["base"]), str(other), "-o", str(tmp_path / "rep")])
     err = capsys.readouterr().err
     assert rc == 2
@@ -119,8 +123,16 @@ def test_different_scenes_are_refused(runs, tmp_path, capsys):
 TAN = math.tan(math.radians(25.0))
 
 
-def handmade(path: Path, sliding: dict, *, name="toy", packing: Path, ratio_step=0.1, targets=None,
-             reverse=()) -> Path:
+def handmade(
+    path: Path,
+    sliding: dict,
+    *,
+    name="toy",
+    packing: Path,
+    ratio_step=0.1,
+    targets=None,
+    reverse=(),
+) -> Path:
     """A 4-stage run directory: ``sliding`` maps stage -> list of (id1, id2) pairs sliding;
     all five pairs are in contact at every stage; pairs in ``reverse`` are written (id2, id1)."""
     pairs = [(0, 1), (0, 2), (1, 2), (2, 3), (3, 4)]
@@ -129,21 +141,77 @@ def handmade(path: Path, sliding: dict, *, name="toy", packing: Path, ratio_step
         now = {tuple(sorted(p)) for p in sliding.get(k, [])}
         t = (targets or {}).get(k, (1.0, 1.0, 1.0 + 0.1 * k))
         row = {c: 0.0 for c in STAGE_COLUMNS if c != "effort"}
-        row.update(stage=k, phase="shear", target_sx=t[0], target_sy=t[1], target_sz=t[2], sx=t[0], sy=t[1], sz=t[2],
-                   ex=1e-4 * k, ey=1e-4 * k, ez=2e-4 * k, p=1.0, tau_oct=ratio_step * k, stress_ratio=ratio_step * k,
-                   gamma_oct=1e-5 * k, eps_v=4e-4 * k, mu_sigma=-1.0, n_contacts=len(pairs), n_sliding=len(now),
-                   n_slip_onsets=len(now - prev), converged=1, iterations=3, residual=1e-12, wall_s=0.1 * k, volume=1.0)
+        row.update(
+            stage=k,
+            phase="shear",
+            target_sx=t[0],
+            target_sy=t[1],
+            target_sz=t[2],
+            sx=t[0],
+            sy=t[1],
+            sz=t[2],
+            ex=1e-4 * k,
+            ey=1e-4 * k,
+            ez=2e-4 * k,
+            p=1.0,
+            tau_oct=ratio_step * k,
+            stress_ratio=ratio_step * k,
+            gamma_oct=1e-5 * k,
+            eps_v=4e-4 * k,
+            mu_sigma=-1.0,
+            n_contacts=len(pairs),
+            n_sliding=len(now),
+            n_slip_onsets=len(now - prev),
+            converged=1,
+            iterations=3,
+            residual=1e-12,
+            wall_s=0.1 * k,
+            volume=1.0,
+        )
         rows.append(row)
         for a, b in pairs:
             slide = (a, b) in now
             i1, i2 = (b, a) if (a, b) in reverse else (a, b)
-            cts.append(dict(stage=k, id1=i1, id2=i2, fn=1.0, ft=TAN if slide else 0.1, overlap=1e-3,
-                            sliding=int(slide), nx=1.0, ny=0.0, nz=0.0, fx=1.0, fy=0.0, fz=0.0, lx=1.0, ly=0.0, lz=0.0))
+            cts.append(
+                dict(
+                    stage=k,
+                    id1=i1,
+                    id2=i2,
+                    fn=1.0,
+                    ft=TAN if slide else 0.1,
+                    overlap=1e-3,
+                    sliding=int(slide),
+                    nx=1.0,
+                    ny=0.0,
+                    nz=0.0,
+                    fx=1.0,
+                    fy=0.0,
+                    fz=0.0,
+                    lx=1.0,
+                    ly=0.0,
+                    lz=0.0,
+                )
+            )
         prev = now
-    meta = {"engine": "gem", "engine_version": "hand-made", "end_reason": "max_stages", "end_detail": "", "wall_s": 0.4,
-            "scene": {"name": name, "packing": {"file": packing.name, "resolved_path": str(packing)},
-                      "contact": {"kn": 1.0, "kt": 0.7, "friction_deg": 25.0},
-                      "loading": {"p0": 1.0, "iso_increment": 0.5, "path": "triaxial", "increment": 0.1, "max_stages": 4}}}
+    meta = {
+        "engine": "gem",
+        "engine_version": "hand-made",
+        "end_reason": "max_stages",
+        "end_detail": "",
+        "wall_s": 0.4,
+        "scene": {
+            "name": name,
+            "packing": {"file": packing.name, "resolved_path": str(packing)},
+            "contact": {"kn": 1.0, "kt": 0.7, "friction_deg": 25.0},
+            "loading": {
+                "p0": 1.0,
+                "iso_increment": 0.5,
+                "path": "triaxial",
+                "increment": 0.1,
+                "max_stages": 4,
+            },
+        },
+    }
     return write_run(path, pd.DataFrame(rows), pd.DataFrame(cts)[CONTACT_COLUMNS], meta)
 
 
@@ -170,25 +238,37 @@ def test_slip_onset_matching_on_handmade_runs(tmp_path, packing):
     min 0."""
     ref = read_run(handmade(tmp_path / "ref", REF_SLIDING, packing=packing))
     run = read_run(handmade(tmp_path / "run", RUN_SLIDING, packing=packing, reverse=[(1, 2)]))
-    assert 2 in set(run.contacts["id1"][run.contacts["id2"] == 1])   # the reversed pair is really there
+    assert 2 in set(
+        run.contacts["id1"][run.contacts["id2"] == 1]
+    )  # the reversed pair is really there
     c = compare_runs([ref, run], tolerances={})
     v = lambda m: c.value(m, "run")  # noqa: E731
     assert v("onset_matched_fraction") == pytest.approx(0.6)
     assert v("onset_diff_mean") == 1 and v("onset_diff_max") == 1
     assert v("onset_only_reference") == 1 and v("onset_only_run") == 1
-    assert v("first_slip_stage") == 3 and c.value("first_slip_stage", "ref") == 2 and v("first_slip_stage_diff") == 1
+    assert (
+        v("first_slip_stage") == 3
+        and c.value("first_slip_stage", "ref") == 2
+        and v("first_slip_stage_diff") == 1
+    )
     assert v("first_slip_ratio_rel_diff") == pytest.approx(0.5)
     assert v("slip_groups") == 2 and c.value("slip_groups", "ref") == 1
-    assert v("slip_groups_count_diff") == 1 and v("slip_group_stage_diff_max") == 1 and v("slip_group_size_diff_max") == 0
+    assert (
+        v("slip_groups_count_diff") == 1
+        and v("slip_group_stage_diff_max") == 1
+        and v("slip_group_size_diff_max") == 0
+    )
     assert v("jaccard_mean") == pytest.approx(16 / 45) and v("jaccard_min") == 0
     ot = c.onsets["run"].set_index(["id1", "id2"])
     assert ot.loc[(1, 2), "onset_ref"] == 3 and ot.loc[(1, 2), "onset_run"] == 4
     assert ot.loc[(2, 3), "onset_run"] == -1 and ot.loc[(3, 4), "onset_ref"] == -1
     assert c.pre_slip_end == 2
-    assert not c.warnings   # n_slip_onsets in stages.csv agrees with the contacts
+    assert not c.warnings  # n_slip_onsets in stages.csv agrees with the contacts
 
 
-def test_handmade_runs_of_another_scene_or_packing_or_targets_are_refused(tmp_path, packing, capsys):
+def test_handmade_runs_of_another_scene_or_packing_or_targets_are_refused(
+    tmp_path, packing, capsys
+):
     """Problem: (a) a run whose meta scene name is "other"; (b) a run of the same scene
     name whose packing file has different content; (c) a run whose stage-3 target σz is
     1.3 + 1e-6 instead of 1.3. Answer: each is refused with BadInput (CLI exit 2) naming
@@ -198,8 +278,14 @@ def test_handmade_runs_of_another_scene_or_packing_or_targets_are_refused(tmp_pa
     pk2 = tmp_path / "toy2.csv"
     pk2.write_text("id,x,y,z,radius,role\n0,0,0,0,2,internal\n")
     other_pk = handmade(tmp_path / "otherpk", REF_SLIDING, packing=pk2)
-    shifted = handmade(tmp_path / "shifted", REF_SLIDING, packing=packing, targets={3: (1.0, 1.0, 1.3 + 1e-6)})
-    for path, key in ((other, "meta.scene.name"), (other_pk, "meta.scene.packing"), (shifted, "stages.csv target_sz")):
+    shifted = handmade(
+        tmp_path / "shifted", REF_SLIDING, packing=packing, targets={3: (1.0, 1.0, 1.3 + 1e-6)}
+    )
+    for path, key in (
+        (other, "meta.scene.name"),
+        (other_pk, "meta.scene.packing"),
+        (shifted, "stages.csv target_sz"),
+    ):
         with pytest.raises(BadInput, match=key.replace(".", r"\.")):
             compare_runs([read_run(ref), read_run(path)], tolerances={})
         assert cli.main(["compare", str(ref), str(path)]) == 2
@@ -207,7 +293,7 @@ def test_handmade_runs_of_another_scene_or_packing_or_targets_are_refused(tmp_pa
 
 
 def test_committed_tolerance_file_is_complete():
-    """Problem: load reference_runs/tolerances.toml. Answer: it parses; gem_vs_gem bounds
+    """Problem: load gem/compare/tolerances.toml. Answer: it parses; gem_vs_gem bounds
     the pre-slip relative strain differences by 1e-9 and dem_vs_gem the first-slip stage
     difference by 1 increment; every entry carries a justification (load_tolerances
     refuses an entry without one) and, now that the DEM bounds were set from measured runs,
@@ -236,7 +322,7 @@ def test_figure_functions_return_figures(runs):
     axes carry the paper's axis labels (τoct/p, σz; γoct labelled as the paper's eq. 14)."""
     from matplotlib.figure import Figure
 
-    from gem import report
+    from gem.report import figures as report
 
     r = read_run(runs["base"])
     f3, f4, f5 = report.plot_fig3([r]), report.plot_fig4([r]), report.plot_fig5([r])

@@ -14,6 +14,7 @@ and the inclined contacts all reach Coulomb (|ft| = tanφ·fn) when
 (σx = σy = p0, σz raised) σz cannot exceed p0(1 + tanφ)/(1 − tanφ), and GEM must
 report a loss of stability there.
 """
+
 import math
 
 import numpy as np
@@ -21,7 +22,7 @@ from numpy.testing import assert_allclose
 
 from conftest import rotated_octahedron, write_scene
 from gem.engines.gem import simulate
-from gem.scene import load_scene
+from gem.core.scene import load_scene
 
 KN, KT, D, P0 = 100.0, 70.0, 1.0, 1.0
 
@@ -33,8 +34,17 @@ def expected_strain(sx, sy, sz, kn=KN, kt=KT, d=D):
 
 
 def run_cage(tmp_path, geometry="small", friction=25.0, increment=0.05, max_stages=60):
-    scene = write_scene(tmp_path, rotated_octahedron(D), kn=KN, kt=KT, friction_deg=friction, p0=P0,
-                        increment=increment, max_stages=max_stages, extra=f'[gem]\ngeometry = "{geometry}"\n')
+    scene = write_scene(
+        tmp_path,
+        rotated_octahedron(D),
+        kn=KN,
+        kt=KT,
+        friction_deg=friction,
+        p0=P0,
+        increment=increment,
+        max_stages=max_stages,
+        extra=f'[gem]\ngeometry = "{geometry}"\n',
+    )
     return simulate(load_scene(scene), progress=False)
 
 
@@ -58,7 +68,13 @@ def test_coulomb_limit_ends_the_path_at_the_predicted_load(tmp_path):
     mu = math.tan(math.radians(25.0))
     limit = P0 * (1 + mu) / (1 - mu)
     last = stages.iloc[-1]
-    assert meta["end_reason"] == "loss_of_stability"
+    # a peak: with the four contacts sliding the stress-strain tangent is singular
+    assert meta["end_reason"] == "peak"
+    assert meta["end_of_path"]["tangent_ratio_next"] < 1e-6
+    assert sorted(meta["end_of_path"]["starting_to_slide"]) == sorted(
+        [list(p) for p in meta["end_of_path"]["sliding_contacts"]]
+    )
+    assert len(meta["end_of_path"]["sliding_contacts"]) == 4
     assert last["target_sz"] <= limit + 1e-9
     assert last["target_sz"] + 0.05 > limit
     assert (stages["n_sliding"] == 0).all()

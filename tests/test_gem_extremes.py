@@ -16,14 +16,16 @@ Problems (fcc14, μσ = 0 unless stated) and the outcome each must give:
 - loading well past the peak: the path ends at a recorded stage, nothing after it;
 - barely separated spheres (gaps 1e-6·d): no contact carries load — a clear end.
 """
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
 from conftest import write_scene
 from gem.engines.gem import simulate
-from gem.packing import fcc14, Packing
-from gem.scene import load_scene
+from gem.core.packing import Packing
+from gem.packings.lattice import fcc14
+from gem.core.scene import load_scene
 
 
 def run(fcc14_scene, *ov):
@@ -39,7 +41,7 @@ def no_nan(stages, contacts):
 def test_frictionless_fcc_cell_is_a_mechanism(fcc14_scene):
     stages, contacts, meta = run(fcc14_scene, "contact.friction_deg=0")
     assert meta["model"]["rotational_dofs"] is False
-    assert meta["end_reason"] == "loss_of_stability" and len(stages) == 0
+    assert meta["end_reason"] in ("peak", "no_equilibrium") and len(stages) == 0
     assert "stage 1 " in meta["end_detail"]
 
 
@@ -52,7 +54,7 @@ def test_friction_89_never_slides(fcc14_scene):
 
 def test_tiny_kt_cannot_hold_the_cell(fcc14_scene):
     stages, contacts, meta = run(fcc14_scene, "contact.kt=1.422e-4")
-    assert meta["end_reason"] == "loss_of_stability" and len(stages) == 0
+    assert meta["end_reason"] in ("peak", "no_equilibrium") and len(stages) == 0
 
 
 def test_large_kt_converges(fcc14_scene):
@@ -64,8 +66,15 @@ def test_large_kt_converges(fcc14_scene):
 @pytest.mark.parametrize("scale", [1e-6, 1e6])
 def test_stiffness_scale_gives_the_same_dimensionless_answer(fcc14_scene, scale):
     def scaled(s):
-        return [f"contact.kn={142.2 * s!r}", f"contact.kt={99.54 * s!r}", f"loading.p0={5.0 * s!r}",
-                f"loading.iso_increment={0.06 * s!r}", f"loading.increment={0.06 * s!r}", "loading.max_stages=60"]
+        return [
+            f"contact.kn={142.2 * s!r}",
+            f"contact.kt={99.54 * s!r}",
+            f"loading.p0={5.0 * s!r}",
+            f"loading.iso_increment={0.06 * s!r}",
+            f"loading.increment={0.06 * s!r}",
+            "loading.max_stages=60",
+        ]
+
     base, _, _ = run(fcc14_scene, *scaled(1.0))
     other, c, _ = run(fcc14_scene, *scaled(scale))
     no_nan(other, c)
@@ -77,15 +86,18 @@ def test_stiffness_scale_gives_the_same_dimensionless_answer(fcc14_scene, scale)
 
 
 def test_huge_increment_ends_cleanly(fcc14_scene):
-    stages, contacts, meta = simulate(fcc14_scene("loading.increment=6.0", "loading.mu_sigma=-1"), progress=False)
+    stages, contacts, meta = simulate(
+        fcc14_scene("loading.increment=6.0", "loading.mu_sigma=-1"), progress=False
+    )
     no_nan(stages, contacts)
-    assert meta["end_reason"] == "loss_of_stability"
+    assert meta["end_reason"] in ("peak", "no_equilibrium")
     assert len(stages) == 84 and (stages["phase"] == "isotropic").all()
 
 
 def test_loading_past_the_peak_stops_at_the_last_equilibrium(fcc14_scene):
     stages, contacts, meta = simulate(fcc14_scene("loading.mu_sigma=-1"), progress=False)
-    assert meta["end_reason"] == "loss_of_stability"
+    assert meta["end_reason"] in ("peak", "no_equilibrium")
+    assert meta["end_of_path"]["residual_history"]
     assert meta["last_converged_stage"] == stages["stage"].max() == len(stages)
     assert contacts["stage"].max() == len(stages)
     assert stages["stress_ratio"].iloc[-1] > 0.5
@@ -96,5 +108,5 @@ def test_barely_separated_spheres(tmp_path):
     sep = Packing(pos=p.pos * (1 + 1e-6), radius=p.radius, boundary=p.boundary)
     scene = load_scene(write_scene(tmp_path, sep, kn=142.2, kt=99.54, p0=5.0, iso_increment=0.06))
     stages, contacts, meta = simulate(scene, progress=False)
-    assert meta["end_reason"] == "loss_of_stability" and len(stages) == 0
+    assert meta["end_reason"] == "no_equilibrium" and len(stages) == 0
     assert "no contact" in meta["end_detail"]

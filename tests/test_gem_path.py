@@ -14,18 +14,19 @@ Problems (fcc14 unless stated) and the exact answers:
   error that halves when the increment halves (a first-order dissipation estimate);
 - refinement: the strain at equal target stress converges as the increment shrinks.
 """
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
 from gem.engines.gem import simulate
-from gem.measures import mu_sigma as mu_sigma_of
+from gem.core.measures import mu_sigma as mu_sigma_of
 
 
 @pytest.mark.parametrize("mu", [-1.0, 0.0, 1.0])
 def test_targets_p_and_mu_sigma_held(fcc14_scene, mu):
     stages, _, meta = simulate(fcc14_scene(f"loading.mu_sigma={mu}"), progress=False)
-    assert meta["end_reason"] in ("loss_of_stability", "path_complete")
+    assert meta["end_reason"] in ("peak", "no_equilibrium", "path_complete")
     for k in ("x", "y", "z"):
         assert_allclose(stages[f"s{k}"], stages[f"target_s{k}"], rtol=0, atol=1e-9 * 5.0)
     shear = stages[stages["phase"] == "shear"]
@@ -39,20 +40,29 @@ def test_targets_p_and_mu_sigma_held(fcc14_scene, mu):
 
 
 def test_small_displacement_is_linear_before_slip(fcc14_scene):
-    stages, _, _ = simulate(fcc14_scene("gem.geometry=small", "loading.mu_sigma=-0.5"), progress=False)
+    stages, _, _ = simulate(
+        fcc14_scene("gem.geometry=small", "loading.mu_sigma=-0.5"), progress=False
+    )
     shear = stages[(stages["phase"] == "shear")]
     pre = shear[shear["n_sliding"] == 0]
     assert len(pre) > 20
     steps = np.diff(pre[["ex", "ey", "ez"]].to_numpy(), axis=0)
-    assert_allclose(steps, np.broadcast_to(steps[0], steps.shape), rtol=0, atol=1e-8 * np.abs(steps).max())
+    assert_allclose(
+        steps, np.broadcast_to(steps[0], steps.shape), rtol=0, atol=1e-8 * np.abs(steps).max()
+    )
     iso = stages[stages["phase"] == "isotropic"]
     ratio = iso["ex"] / iso["target_sx"]
     assert_allclose(ratio, ratio.iloc[0], rtol=1e-8)
 
 
 def _pre_slip_difference(fcc14_scene, scale):
-    common = [f"loading.p0={5.0 * scale!r}", f"loading.iso_increment={0.06 * scale!r}",
-              f"loading.increment={0.06 * scale!r}", "loading.max_stages=60", "loading.mu_sigma=0"]
+    common = [
+        f"loading.p0={5.0 * scale!r}",
+        f"loading.iso_increment={0.06 * scale!r}",
+        f"loading.increment={0.06 * scale!r}",
+        "loading.max_stages=60",
+        "loading.mu_sigma=0",
+    ]
     small, _, _ = simulate(fcc14_scene("gem.geometry=small", *common), progress=False)
     upd, _, _ = simulate(fcc14_scene("gem.geometry=updated", *common), progress=False)
     n = min(len(small), len(upd))
@@ -64,12 +74,14 @@ def _pre_slip_difference(fcc14_scene, scale):
 def test_updated_geometry_converges_to_small_displacement(fcc14_scene):
     d1, e1 = _pre_slip_difference(fcc14_scene, 1.0)
     d2, e2 = _pre_slip_difference(fcc14_scene, 0.1)
-    assert d1 < 10 * e1               # the difference is of the order of the strain
-    assert 7.0 < d1 / d2 < 13.0       # and proportional to it
+    assert d1 < 10 * e1  # the difference is of the order of the strain
+    assert 7.0 < d1 / d2 < 13.0  # and proportional to it
 
 
 def test_energy_balance_exact_before_slip_in_small_displacement(fcc14_scene):
-    stages, _, _ = simulate(fcc14_scene("gem.geometry=small", "loading.max_stages=20"), progress=False)
+    stages, _, _ = simulate(
+        fcc14_scene("gem.geometry=small", "loading.max_stages=20"), progress=False
+    )
     assert (stages["dissipation"] == 0).all()
     assert_allclose(stages["work"], stages["stored_energy"], rtol=1e-9)
 
@@ -78,11 +90,19 @@ def test_energy_balance_error_halves_with_the_increment(fcc14_scene):
     """μσ = −1 through its slip groups to σz = 10 (before the peak, all runs converge)."""
     errors = []
     for inc in (0.06, 0.03):
-        stages, _, _ = simulate(fcc14_scene(f"loading.increment={inc}", "loading.mu_sigma=-1",
-                                            f"loading.max_stages={int(round(5.0 / inc))}"), progress=False)
+        stages, _, _ = simulate(
+            fcc14_scene(
+                f"loading.increment={inc}",
+                "loading.mu_sigma=-1",
+                f"loading.max_stages={int(round(5.0 / inc))}",
+            ),
+            progress=False,
+        )
         last = stages.iloc[-1]
-        assert last["dissipation"] > 0.05 * last["work"]      # slips really dissipate
-        errors.append(abs(last["work"] - last["stored_energy"] - last["dissipation"]) / last["work"])
+        assert last["dissipation"] > 0.05 * last["work"]  # slips really dissipate
+        errors.append(
+            abs(last["work"] - last["stored_energy"] - last["dissipation"]) / last["work"]
+        )
     assert errors[0] < 1e-2
     assert 0.35 < errors[1] / errors[0] < 0.65
 
@@ -93,8 +113,14 @@ def test_strains_converge_under_increment_refinement(fcc14_scene):
     first slip they are zero (elastic response is path independent) to 1e-8."""
     runs = {}
     for inc in (0.06, 0.03, 0.015):
-        stages, _, _ = simulate(fcc14_scene(f"loading.increment={inc}", "loading.mu_sigma=0",
-                                            f"loading.max_stages={int(round(3.96 / inc))}"), progress=False)
+        stages, _, _ = simulate(
+            fcc14_scene(
+                f"loading.increment={inc}",
+                "loading.mu_sigma=0",
+                f"loading.max_stages={int(round(3.96 / inc))}",
+            ),
+            progress=False,
+        )
         s = stages[stages["phase"] == "shear"].copy()
         s["key"] = np.round(s["target_sz"], 9)
         runs[inc] = s.set_index("key")

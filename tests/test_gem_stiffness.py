@@ -10,31 +10,34 @@ the residual r = [force/moment balance; stress control] must equal J·v:
   with the contact frame, terms of relative size |f|/(kn·d) = overlap/d ≈ 2e-4 here; the
   agreement must be at that level (bound 2e-3), and is not exact (h = 1e-8·d).
 """
+
 import numpy as np
 import pytest
 
-from gem.loadpath import stage_targets
-from gem.packing import read_packing
-from gem.solver.newton import _Trial, _residuals, carry_history, candidate_pairs, jacobian
-from gem.solver.path import run_path
+from gem.core.loadpath import stage_targets
+from gem.core.packing import read_packing
+from gem.engines.gem import scene_path, solver_settings
+from gem.solver.path import make_workspace
+from gem.solver.stage import StageProblem, candidate_pairs
 
 
 def state_at(scene, stage):
     pk = read_packing(scene.packing_path)
     targets = stage_targets(scene)
-    for out, prob in run_path(scene, pk, targets):
+    for out, model in scene_path(scene, pk, targets):
         assert out.converged
         if out.stage == stage:
-            return prob, out.equilibrium, targets
+            settings = solver_settings(scene)
+            ws = make_workspace(model, settings, np.isin(np.arange(pk.n), pk.rattlers))
+            return (model, settings, ws), out.equilibrium, targets
     raise AssertionError("stage not reached")
 
 
 def fd_error(prob, eq, target, seed=0, h=None):
-    n = len(prob.radius)
-    pairs = candidate_pairs(eq.pos, prob.radius, prob.candidate_margin)
-    ft_old, n_old = carry_history(eq, pairs, n)
-    trial = _Trial(prob, eq, pairs, ft_old, n_old)
-    nf = prob.dofs.n_free
+    model, settings, ws = prob
+    pairs = candidate_pairs(eq.pos, model.radius, settings.candidate_margin)
+    stage = StageProblem(model, settings, ws, eq, pairs, target)
+    nf = ws.dofs.n_free
     rng = np.random.default_rng(seed)
     z = np.concatenate([np.zeros(nf), eq.strain])
     # a nearby trial point inside the current stick/slip state
@@ -42,15 +45,15 @@ def fd_error(prob, eq, target, seed=0, h=None):
     z = z + dz0
 
     def r(zz):
-        pos, u, strain, st, F, R, Q = trial(zz)
-        G, _, _ = _residuals(prob, st, R, Q, strain, target)
-        return np.concatenate([R, G]), st
+        state = stage.evaluate(zz)
+        return state.residual, state
 
-    r0, st0 = r(z)
-    J = jacobian(prob, pairs, st0, z[nf:], target)
-    v = rng.normal(size=nf + 3) * np.r_[np.full(nf, 1.0), np.full(3, 0.1 / prob.radius.mean())]
+    r0, state0 = r(z)
+    st0 = state0.contacts
+    J = stage.jacobian(z, state0)
+    v = rng.normal(size=nf + 3) * np.r_[np.full(nf, 1.0), np.full(3, 0.1 / model.radius.mean())]
     v /= np.linalg.norm(v)
-    h = h or (1e-6 if prob.small else 1e-8) * prob.radius.mean()
+    h = h or (1e-6 if settings.small else 1e-8) * model.radius.mean()
     fd = (r(z + h * v)[0] - r(z - h * v)[0]) / (2 * h)
     jv = J @ v
     return np.linalg.norm(fd - jv) / np.linalg.norm(jv), int(st0.sliding.sum())
@@ -76,7 +79,7 @@ def test_sliding_tangent_matches_finite_differences(fcc14_scene, geometry, tol):
     scene = fcc14_scene(f"gem.geometry={geometry}")
     prob, eq, targets = state_at(scene, 178)
     t = targets[targets.stage == 179][["target_sx", "target_sy", "target_sz"]].to_numpy()[0]
-    err, sliding = fd_error(prob, eq, t, h=1e-9 * prob.radius.mean())
+    err, sliding = fd_error(prob, eq, t, h=1e-9 * prob[0].radius.mean())
     assert sliding > 0
     assert err < tol
 

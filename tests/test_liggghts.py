@@ -7,8 +7,9 @@ Scenes used here:
   origin without spinning (cube symmetry), so each contact's relative displacement is
   the corner's displacement u = −E·X: overlap δ = −n·u (n = X/|X| points from the centre
   to the corner) and tangential displacement u_t = u − (n·u)n.
-- ``fcc14``: the shipped scene (SPEC §3.1, d = 0.02 cm).
+- ``fcc14``: the shipped scene (docs/decisions.md §1, d = 0.02 cm).
 """
+
 from __future__ import annotations
 
 import math
@@ -23,14 +24,15 @@ import pytest
 import gem
 from conftest import write_scene
 from gem.engines import liggghts as L
-from gem.packing import Packing
+from gem.core.packing import Packing
 
 ROOT = Path(__file__).resolve().parents[1]
 FCC14 = ROOT / "reference_runs" / "scenes" / "fcc14.toml"
 
 pytestmark = pytest.mark.engine
 needs_liggghts = pytest.mark.skipif(
-    not L.available(), reason="liggghts is not installed (apt-get install liggghts; CI installs it)")
+    not L.available(), reason="liggghts is not installed (apt-get install liggghts; CI installs it)"
+)
 
 KN, KT, FRICTION = 142.2, 99.54, 25.0
 R_IN, R_OUT = 0.02, 0.01
@@ -38,8 +40,15 @@ R_IN, R_OUT = 0.02, 0.01
 
 def _run(deck: Path) -> None:
     """Run an exported deck as the harness does; fail with the log tail on any error."""
-    out = subprocess.run(L.command(deck), cwd=deck.parent, capture_output=True, text=True, errors="replace", timeout=600,
-                         stdin=subprocess.DEVNULL)
+    out = subprocess.run(
+        L.command(deck),
+        cwd=deck.parent,
+        capture_output=True,
+        text=True,
+        errors="replace",
+        timeout=600,
+        stdin=subprocess.DEVNULL,
+    )
     (deck.parent / "engine.log").write_text(out.stdout + out.stderr)
     assert out.returncode == 0, (out.stdout + out.stderr)[-3000:]
 
@@ -47,10 +56,26 @@ def _run(deck: Path) -> None:
 def _cube9(tmp_path: Path) -> Path:
     """One internal sphere (id 8, radius R_IN) touching eight corner boundary spheres."""
     h = (R_IN + R_OUT) / math.sqrt(3.0)
-    pos = [[sx * h, sy * h, sz * h] for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)] + [[0.0, 0.0, 0.0]]
-    packing = Packing(pos=np.array(pos), radius=np.array([R_OUT] * 8 + [R_IN]), boundary=np.array([True] * 8 + [False]))
-    return write_scene(tmp_path, packing, name="cube9", kn=KN, kt=KT, friction_deg=FRICTION, p0=1.0,
-                       iso_increment=0.5, path="isotropic", increment=0.1)
+    pos = [[sx * h, sy * h, sz * h] for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)] + [
+        [0.0, 0.0, 0.0]
+    ]
+    packing = Packing(
+        pos=np.array(pos),
+        radius=np.array([R_OUT] * 8 + [R_IN]),
+        boundary=np.array([True] * 8 + [False]),
+    )
+    return write_scene(
+        tmp_path,
+        packing,
+        name="cube9",
+        kn=KN,
+        kt=KT,
+        friction_deg=FRICTION,
+        p0=1.0,
+        iso_increment=0.5,
+        path="isotropic",
+        increment=0.1,
+    )
 
 
 @needs_liggghts
@@ -71,7 +96,7 @@ def test_constant_stiffness_polydisperse_pair(tmp_path):
     −n·u and |ft| = kt·|u_t| for the corner displacement u = −E·X (to 1e-3, the
     difference being the finite rotation of the contact frame).
     """
-    from gem.scene import load_scene
+    from gem.core.scene import load_scene
 
     scene = load_scene(_cube9(tmp_path))
     strain = (1e-4, 2e-4, 3e-4)
@@ -83,7 +108,7 @@ def test_constant_stiffness_polydisperse_pair(tmp_path):
     assert len(c) == 8 and set(c["id2"]) == {8} and set(c["id1"]) == set(range(8))
     np.testing.assert_allclose(c["fn"] / c["overlap"], KN, rtol=1e-9)
     # raw dump: |ft| against the shear history LIGGGHTS keeps (kt * |shear| when sticking)
-    (_, cols, arr), = list(L._blocks(deck.parent / L.RAW_DIR / "contacts.dump"))
+    ((_, cols, arr),) = list(L._blocks(deck.parent / L.RAW_DIR / "contacts.dump"))
     ft = np.linalg.norm(arr[:, 15:18], axis=1)
     sh = np.linalg.norm(arr[:, 18:21], axis=1)
     np.testing.assert_allclose(ft / sh, KT, rtol=1e-9)
@@ -91,24 +116,24 @@ def test_constant_stiffness_polydisperse_pair(tmp_path):
     pk = pd.read_csv(tmp_path / "cube9.csv")
     X = pk[["x", "y", "z"]].to_numpy()[c["id1"].to_numpy()]
     u = -np.asarray(strain) * X
-    n = -X / np.linalg.norm(X, axis=1)[:, None]          # normal from id1 (corner) to id2 (centre)
-    delta = np.einsum("ci,ci->c", n, u)                    # corner moving along n closes the gap
+    n = -X / np.linalg.norm(X, axis=1)[:, None]  # normal from id1 (corner) to id2 (centre)
+    delta = np.einsum("ci,ci->c", n, u)  # corner moving along n closes the gap
     ut = u - delta[:, None] * n
     np.testing.assert_allclose(c["overlap"], delta, rtol=1e-3)
     np.testing.assert_allclose(c["ft"], KT * np.linalg.norm(ut, axis=1), rtol=1e-3)
-    assert (c["ft"] < math.tan(math.radians(FRICTION)) * c["fn"]).all()   # sticking, as assumed
+    assert (c["ft"] < math.tan(math.radians(FRICTION)) * c["fn"]).all()  # sticking, as assumed
 
 
 @needs_liggghts
 def test_fcc14_strain_sanity_figure(tmp_path):
-    """SPEC §7 sanity figure: fcc14 driven by strain to E = (1e-3, 1e-3, 3e-3).
+    """docs/engines.md cross-check: fcc14 driven by strain to E = (1e-3, 1e-3, 3e-3).
 
     Answer: σx = σy = 27.481, σz = 60.990 (compression positive, V = current cube volume
     a³(1−εx)(1−εy)(1−εz)), to 1e-3 relative — the engine's boundary-force stress and the
     Love–Weber stress recomputed from its contact dump (force by id1 on id2 ⊗ branch).
     """
-    from gem.scene import load_scene
-    from gem.measures import hull_volume, love_weber_stress
+    from gem.core.scene import load_scene
+    from gem.core.measures import hull_volume, love_weber_stress
 
     scene = load_scene(FCC14)
     deck = L.export(scene, tmp_path / "run", strain_stages=[(1e-3, 1e-3, 3e-3)], strain_step=2e-6)
@@ -124,7 +149,7 @@ def test_fcc14_strain_sanity_figure(tmp_path):
     branch = pos[c["id2"].to_numpy()] - pos[c["id1"].to_numpy()]
     vol = hull_volume(pos[:8])
     a = 0.02 * math.sqrt(2.0)
-    assert vol == pytest.approx(a ** 3 * (1 - 1e-3) ** 2 * (1 - 3e-3), rel=1e-12)
+    assert vol == pytest.approx(a**3 * (1 - 1e-3) ** 2 * (1 - 3e-3), rel=1e-12)
     sigma = love_weber_stress(c[["fx", "fy", "fz"]].to_numpy(), branch, vol)
     np.testing.assert_allclose(np.diag(sigma), expected, rtol=1e-3)
     assert len(c) == 36 and (c["fn"] > 0).all()
@@ -146,7 +171,9 @@ def test_pair_gran_local_column_order(tmp_path):
     m = np.array([2.0, -1.0, 2.0]) / 3.0
     d = 0.0295
     x2 = d * m
-    compute = next(ln for ln in L.TEMPLATE.read_text().splitlines() if ln.startswith("compute         cpl"))
+    compute = next(
+        ln for ln in L.TEMPLATE.read_text().splitlines() if ln.startswith("compute         cpl")
+    )
     cols = " ".join(f"c_cpl[{i}]" for i in range(1, 23))
     (tmp_path / "two.in").write_text(f"""
 units si
@@ -172,12 +199,18 @@ fix m5 all property/global coefficientFriction peratomtypepair 2 0.5 0.5 0.5 0.5
 timestep 1e-6
 {compute}
 run 0
-write_dump all local two.dump {cols} modify format "{' '.join(['%.17g'] * 22)}"
+write_dump all local two.dump {cols} modify format "{" ".join(["%.17g"] * 22)}"
 """)
-    out = subprocess.run([L.BINARY, "-in", "two.in", "-echo", "none", "-nocite", "-log", "none"],
-                         cwd=tmp_path, capture_output=True, text=True, errors="replace", timeout=120)
+    out = subprocess.run(
+        [L.BINARY, "-in", "two.in", "-echo", "none", "-nocite", "-log", "none"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        errors="replace",
+        timeout=120,
+    )
     assert out.returncode == 0, out.stdout[-2000:]
-    (_, header, arr), = list(L._blocks(tmp_path / "two.dump"))
+    ((_, header, arr),) = list(L._blocks(tmp_path / "two.dump"))
     assert len(header) == len(L.LOCAL_COLUMNS) == 22
     row = dict(zip(L.LOCAL_COLUMNS, arr[0]))
     delta = 0.03 - d
@@ -190,12 +223,14 @@ write_dump all local two.dump {cols} modify format "{' '.join(['%.17g'] * 22)}"
     np.testing.assert_allclose([row["x2"], row["y2"], row["z2"]], x_id2, rtol=1e-15, atol=1e-18)
     n12 = (x_id2 - x_id1) / d
     f_on_1 = np.array([row["fx"], row["fy"], row["fz"]])
-    np.testing.assert_allclose(f_on_1, -KN * delta * n12, rtol=1e-12)       # on id1, away from id2
+    np.testing.assert_allclose(f_on_1, -KN * delta * n12, rtol=1e-12)  # on id1, away from id2
     np.testing.assert_allclose([row["fnx"], row["fny"], row["fnz"]], f_on_1, rtol=1e-12)
     np.testing.assert_allclose([row["ftx"], row["fty"], row["ftz"]], 0.0, atol=1e-15)
     c = L.contacts_from_local(arr)
     assert (c.loc[0, "id1"], c.loc[0, "id2"]) == (0, 1)
-    np.testing.assert_allclose(c.loc[0, ["fx", "fy", "fz"]].to_numpy(float), KN * delta * m, rtol=1e-12)
+    np.testing.assert_allclose(
+        c.loc[0, ["fx", "fy", "fz"]].to_numpy(float), KN * delta * m, rtol=1e-12
+    )
     np.testing.assert_allclose(c.loc[0, ["nx", "ny", "nz"]].to_numpy(float), m, rtol=1e-14)
     assert c.loc[0, "fn"] == pytest.approx(KN * delta, rel=1e-12)
     assert c.loc[0, "ft"] == pytest.approx(0.0, abs=1e-15)
@@ -209,10 +244,10 @@ def test_contacts_from_local_orders_ids_and_flips_force():
     n = (1, 0, 0); fn = 1; ft = sqrt(13).
     """
     row = np.zeros(22)
-    row[0:3] = (1.0, 0.0, 0.0)     # x1: atom 5
-    row[3:6] = (0.0, 0.0, 0.0)     # x2: atom 3
+    row[0:3] = (1.0, 0.0, 0.0)  # x1: atom 5
+    row[3:6] = (0.0, 0.0, 0.0)  # x2: atom 3
     row[6:8] = (5, 3)
-    row[9:12] = (1.0, 2.0, 3.0)    # force on atom 5 (id1)
+    row[9:12] = (1.0, 2.0, 3.0)  # force on atom 5 (id1)
     row[21] = 1e-3
     c = L.contacts_from_local(row[None, :])
     assert (c.loc[0, "id1"], c.loc[0, "id2"]) == (2, 4)
@@ -227,13 +262,13 @@ def test_exported_deck_text(tmp_path):
     """The exported fcc14 deck (no LIGGGHTS needed to write it).
 
     Answer: a header naming the scene, the workbench version and every [liggghts] setting;
-    the SPEC §2 model lines (hooke/stiffness + tangential history, the five
+    the docs/model.md §3 model lines (hooke/stiffness + tangential history, the five
     property/global tables, fix move variable with six variables, nve/sphere on the
     internal group); no gravity, no two-argument min()/max(), full-precision dumps; the
     target files hold exactly stage_targets(scene) (bit for bit); atom ids = packing id + 1.
     """
-    from gem.loadpath import stage_targets
-    from gem.scene import load_scene
+    from gem.core.loadpath import stage_targets
+    from gem.core.scene import load_scene
 
     scene = load_scene(FCC14, ["loading.max_stages=30"])
     deck = L.export(scene, tmp_path)
@@ -245,18 +280,27 @@ def test_exported_deck_text(tmp_path):
         assert f"#   {key} = " in head, key
     assert "pair_style      gran model hooke/stiffness tangential history" in text
     for prop in ("kn", "kt", "gamman", "gammat", "coefficientFriction"):
-        assert re.search(rf"^fix\s+\S+\s+all property/global {prop} peratomtypepair 2 ", text, re.M), prop
-    assert re.search(r"^fix\s+bmove boundary move variable v_bdx v_bdy v_bdz v_bvx v_bvy v_bvz$", text, re.M)
+        assert re.search(
+            rf"^fix\s+\S+\s+all property/global {prop} peratomtypepair 2 ", text, re.M
+        ), prop
+    assert re.search(
+        r"^fix\s+bmove boundary move variable v_bdx v_bdy v_bdz v_bvx v_bvy v_bvz$", text, re.M
+    )
     assert re.search(r"^fix\s+integ internal nve/sphere$", text, re.M)
     assert not re.search(r"^\s*fix\s+\S+\s+\S+\s+gravity", text, re.M)
     commands = "\n".join(ln.split("#")[0] for ln in text.splitlines())
-    assert not re.search(r"\b(min|max)\([^()]*,", commands), "two-argument min()/max() do not exist in LIGGGHTS"
+    assert not re.search(r"\b(min|max)\([^()]*,", commands), (
+        "two-argument min()/max() do not exist in LIGGGHTS"
+    )
     assert "%g" not in text and "%.17g" in text
     assert "@@" not in text
     targets = stage_targets(scene)
     for col, name in zip(("target_sx", "target_sy", "target_sz"), L.TARGET_FILES):
-        vals = [float(ln.split()[0]) for ln in (tmp_path / name).read_text().splitlines()
-                if ln.strip() and not ln.startswith("#")]
+        vals = [
+            float(ln.split()[0])
+            for ln in (tmp_path / name).read_text().splitlines()
+            if ln.strip() and not ln.startswith("#")
+        ]
         assert vals == targets[col].tolist()
     assert f"variable        nstages equal {len(targets)}" in text
     atoms = (tmp_path / L.DATA_NAME).read_text().split("Atoms")[1].split()
@@ -267,13 +311,16 @@ def test_exported_deck_text(tmp_path):
 
 @needs_liggghts
 def test_liggghts_error_is_an_engine_error(tmp_path):
-    """A deck LIGGGHTS rejects: run_subprocess raises EngineError and its log tail has the ERROR line."""
+    """A deck LIGGGHTS rejects: run_subprocess raises EngineError and its log tail has
+    the ERROR line."""
     from gem.engines.dem import run_subprocess
-    from gem.errors import EngineError
-    from gem.scene import load_scene
+    from gem.core.errors import EngineError
+    from gem.core.scene import load_scene
 
     deck = L.export(load_scene(FCC14, ["loading.max_stages=1"]), tmp_path)
-    deck.write_text(deck.read_text().replace("read_data       packing.data", "read_data       missing.data"))
+    deck.write_text(
+        deck.read_text().replace("read_data       packing.data", "read_data       missing.data")
+    )
     with pytest.raises(EngineError) as err:
         run_subprocess(L.command(deck), tmp_path, tmp_path / "engine.log", 120)
     assert "ERROR" in err.value.log_tail
@@ -296,8 +343,8 @@ def test_fcc14_against_gem_through_first_slip(tmp_path, mu_sigma):
     before it within 2 %, and its own stress within stress_tol·p0 of every target.
     """
     from gem.engines import run
-    from gem.rundir import read_run
-    from gem.scene import load_scene
+    from gem.core.rundir import read_run
+    from gem.core.scene import load_scene
 
     scene = load_scene(FCC14, ["loading.max_stages=30", f"loading.mu_sigma={mu_sigma}"])
     lg = read_run(run(scene, "liggghts", tmp_path / "liggghts")).stages.set_index("stage")
@@ -312,5 +359,9 @@ def test_fcc14_against_gem_through_first_slip(tmp_path, mu_sigma):
     shear = [k for k in pre if ge.loc[k, "phase"] == "shear"]
     np.testing.assert_allclose(lg.loc[shear, "gamma_oct"], ge.loc[shear, "gamma_oct"], rtol=0.02)
     tol = scene.data["liggghts"]["stress_tol"] * scene.data["loading"]["p0"]
-    for a, t in (("engine_sx", "target_sx"), ("engine_sy", "target_sy"), ("engine_sz", "target_sz")):
+    for a, t in (
+        ("engine_sx", "target_sx"),
+        ("engine_sy", "target_sy"),
+        ("engine_sz", "target_sz"),
+    ):
         assert (np.abs(lg[a] - lg[t]) <= tol).all(), a

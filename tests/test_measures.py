@@ -9,12 +9,13 @@ Hand-computed answers:
 - two spheres pressed by f along x with branch d in a volume V: σxx = f·d/V, others 0;
 - a contact at |ft| = tanφ·fn slides, one at (1 − 1e-6)·tanφ·fn does not.
 """
+
 import math
 
 import numpy as np
 from numpy.testing import assert_allclose
 
-from gem import measures as m
+from gem.core import measures as m
 
 
 def test_p_tau_oct_mu_sigma_by_hand():

@@ -9,6 +9,7 @@ themselves are small (seconds). Temporary run directories go to pytest's ``tmp_p
 
 Environment knobs: ``GEM_NOTEBOOK_BUDGET_S`` (default 60) — the per-notebook budget.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,7 +33,7 @@ EXPECTED = {"compare_methods.ipynb", "speed_vs_accuracy.ipynb", "your_own_scene.
 KERNEL = "python3"
 CELL_TIMEOUT_S = 60
 NOTEBOOK_BUDGET_S = float(os.environ.get("GEM_NOTEBOOK_BUDGET_S", "60"))
-NEEDS_BINARY = {"your_own_scene.ipynb": "yade"}      # runs a (small) DEM scene itself
+NEEDS_BINARY = {"your_own_scene.ipynb": "yade"}  # runs a (small) DEM scene itself
 TRADEOFF_RUNS = ROOT / "reports" / "tradeoff" / "runs.csv"
 PROBE = "import json, sys\nprint(json.dumps({'executable': sys.executable, 'prefix': sys.prefix}))"
 
@@ -46,48 +47,76 @@ def _kernel_name() -> str:
     try:
         KernelSpecManager().get_kernel_spec(KERNEL)
     except NoSuchKernel:
-        r = subprocess.run([sys.executable, "-m", "ipykernel", "install", "--sys-prefix"],
-                           capture_output=True, text=True)
+        r = subprocess.run(
+            [sys.executable, "-m", "ipykernel", "install", "--sys-prefix"],
+            capture_output=True,
+            text=True,
+        )
         if r.returncode != 0:
-            pytest.skip(f"no '{KERNEL}' kernel spec and `python -m ipykernel install --sys-prefix` failed: "
-                        f"{r.stderr.strip()[-300:]}")
+            pytest.skip(
+                f"no '{KERNEL}' kernel spec and `python -m ipykernel install --sys-prefix` failed: "
+                f"{r.stderr.strip()[-300:]}"
+            )
     return KERNEL
 
 
 def _execute(path: Path, tmp_path: Path, monkeypatch) -> tuple[float, dict]:
-    """Run ``path`` top to bottom (a probe cell first); return (wall s, the kernel's executable/prefix)."""
-    monkeypatch.setenv("TMPDIR", str(tmp_path))          # run directories of gem.run(out_dir=None) land here
+    """Run ``path`` top to bottom (a probe cell first); return (wall s, the kernel's
+    executable/prefix)."""
+    monkeypatch.setenv(
+        "TMPDIR", str(tmp_path)
+    )  # run directories of gem.run(out_dir=None) land here
     nb = nbformat.read(str(path), as_version=4)
     nb.cells.insert(0, nbformat.v4.new_code_cell(PROBE))
-    client = nbclient.NotebookClient(nb, kernel_name=_kernel_name(), timeout=CELL_TIMEOUT_S, startup_timeout=60,
-                                     allow_errors=False, resources={"metadata": {"path": str(path.parent)}})
+    client = nbclient.NotebookClient(
+        nb,
+        kernel_name=_kernel_name(),
+        timeout=CELL_TIMEOUT_S,
+        startup_timeout=60,
+        allow_errors=False,
+        resources={"metadata": {"path": str(path.parent)}},
+    )
     t0 = time.perf_counter()
-    client.execute()                                      # raises CellExecutionError (with the traceback) on any error
+    client.execute()  # raises CellExecutionError (with the traceback) on any error
     wall = time.perf_counter() - t0
-    text = "".join(o.get("text", "") for o in nb.cells[0].outputs if o.get("output_type") == "stream")
+    text = "".join(
+        o.get("text", "") for o in nb.cells[0].outputs if o.get("output_type") == "stream"
+    )
     return wall, json.loads(text.strip().splitlines()[-1])
 
 
 def _check_kernel_and_budget(path: Path, wall: float, kernel: dict) -> None:
     assert os.path.realpath(kernel["prefix"]) == os.path.realpath(sys.prefix), (
-        f"{path.name} ran in {kernel['executable']} (prefix {kernel['prefix']}), not in this interpreter's "
-        f"environment {sys.prefix}: the '{KERNEL}' kernel spec points elsewhere (see `jupyter kernelspec list`)")
-    assert wall < NOTEBOOK_BUDGET_S, f"{path.name} took {wall:.1f} s, budget {NOTEBOOK_BUDGET_S:g} s"
+        f"{path.name} ran in {kernel['executable']} (prefix {kernel['prefix']}), not in this "
+        "interpreter's "
+        f"environment {sys.prefix}: the '{KERNEL}' kernel spec points elsewhere (see `jupyter "
+        "kernelspec list`)"
+    )
+    assert wall < NOTEBOOK_BUDGET_S, (
+        f"{path.name} took {wall:.1f} s, budget {NOTEBOOK_BUDGET_S:g} s"
+    )
 
 
 def test_the_three_notebooks_are_there():
     """reports/notebooks/ holds compare_methods, speed_vs_accuracy and your_own_scene."""
-    assert EXPECTED <= {p.name for p in NOTEBOOKS}, f"missing: {sorted(EXPECTED - {p.name for p in NOTEBOOKS})}"
+    assert EXPECTED <= {p.name for p in NOTEBOOKS}, (
+        f"missing: {sorted(EXPECTED - {p.name for p in NOTEBOOKS})}"
+    )
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_committed_without_outputs(path):
-    """Valid nbformat 4; every code cell without outputs or execution count (readable diffs); the kernel
-    is ``python3``; no absolute path of this checkout in the sources (they find the repo root themselves)."""
+    """Valid nbformat 4; every code cell without outputs or execution count (readable diffs);
+    the kernel is ``python3``; no absolute path of this checkout in the sources (they read
+    the committed runs relative to their own folder)."""
     nb = nbformat.read(str(path), as_version=4)
     nbformat.validate(nb)
     assert nb.metadata.get("kernelspec", {}).get("name") == KERNEL
-    dirty = [i for i, c in enumerate(nb.cells) if c.cell_type == "code" and (c.outputs or c.execution_count)]
+    dirty = [
+        i
+        for i, c in enumerate(nb.cells)
+        if c.cell_type == "code" and (c.outputs or c.execution_count)
+    ]
     assert not dirty, f"{path.name}: cells {dirty} carry outputs; clear them before committing"
     src = "\n".join(c.source for c in nb.cells)
     assert str(ROOT) not in src, f"{path.name} hard-codes {ROOT}"
@@ -95,8 +124,9 @@ def test_notebook_committed_without_outputs(path):
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path, monkeypatch):
-    """The notebook executes top to bottom without an error, in the venv's kernel (its sys.prefix is this
-    interpreter's), each cell within CELL_TIMEOUT_S and the whole within NOTEBOOK_BUDGET_S. The speed-vs-accuracy
+    """The notebook executes top to bottom without an error, in the venv's kernel (its
+    sys.prefix is this interpreter's), each cell within CELL_TIMEOUT_S and the whole within
+    NOTEBOOK_BUDGET_S. The speed-vs-accuracy
     notebook uses reports/tradeoff/runs.csv when present, else runs its own small sweep."""
     binary = NEEDS_BINARY.get(path.name)
     if binary and shutil.which(binary) is None:
@@ -107,13 +137,17 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
 
 
 def test_speed_vs_accuracy_other_source(tmp_path, monkeypatch):
-    """The speed-vs-accuracy notebook also works from the source test_notebook_runs did not use: with
-    reports/tradeoff/runs.csv present, its own small sweep (forced by pointing GEM_TRADEOFF_DIR at an empty
+    """The speed-vs-accuracy notebook also works from the source test_notebook_runs did not
+    use: with reports/tradeoff/runs.csv present, its own small sweep (forced by pointing
+    GEM_TRADEOFF_DIR at an empty
     directory) runs without an error within the budget."""
     path = NB_DIR / "speed_vs_accuracy.ipynb"
     if not TRADEOFF_RUNS.is_file():
-        pytest.skip(f"{TRADEOFF_RUNS.relative_to(ROOT)} not written yet (make tradeoff): test_notebook_runs "
-                    "already ran the notebook's own sweep")
+        pytest.skip(
+            f"{TRADEOFF_RUNS.relative_to(ROOT)} not written yet (make tradeoff): "
+            "test_notebook_runs "
+            "already ran the notebook's own sweep"
+        )
     empty = tmp_path / "no-tradeoff"
     empty.mkdir()
     monkeypatch.setenv("GEM_TRADEOFF_DIR", str(empty))

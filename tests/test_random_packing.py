@@ -1,4 +1,5 @@
-"""Tests of the random141 packing generator (gem.random_packing, SPEC §3.2)."""
+"""Tests of the random141 packing generator (gem.packings.random, docs/decisions.md §3)."""
+
 from __future__ import annotations
 
 import math
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from gem import random_packing as rp
+from gem.packings import random as rp
 
 
 @pytest.fixture(scope="module")
@@ -21,6 +22,7 @@ def _fmt(a):
 
 
 # --- the default packing ------------------------------------------------------------------
+
 
 def test_counts(packing):
     """141 spheres: 33 internal, 108 boundary; arrays shaped (141,3), (141,), (141,)."""
@@ -46,7 +48,9 @@ def test_diameters_are_the_drawn_sample(packing):
     same = np.ones(141, bool)
     same[ids] = False
     assert np.array_equal(r[same], drawn[same])
-    rank = np.argsort(np.argsort(np.max(np.abs(pos - pos.mean(axis=0)), axis=1), kind="stable"), kind="stable")
+    rank = np.argsort(
+        np.argsort(np.max(np.abs(pos - pos.mean(axis=0)), axis=1), kind="stable"), kind="stable"
+    )
     for g in resized:
         assert g["drawn_radius"] == drawn[g["id"]]
         assert g["radius"] == r[g["id"]]
@@ -94,7 +98,7 @@ def test_overlaps_small_and_positive(packing):
 def test_overlap_stress_below_one_percent_of_p0(packing):
     """Love–Weber stress of the overlaps alone, fn = 1000*overlap, V = hull volume of the
     boundary centres: |p| < 0.01*p0 = 0.02 and every component |sigma_ij| < 0.02."""
-    from gem.measures import hull_volume, love_weber_stress
+    from gem.core.measures import hull_volume, love_weber_stress
 
     pos, r, b = packing["pos"], packing["radius"], packing["boundary"]
     pairs, ov = rp.contact_pairs(pos, r)
@@ -128,7 +132,8 @@ def test_internal_coordination(packing):
 def test_porosity_plausible(packing):
     """Porosity inside the convex hull of the boundary centres is that of a random packing of
     polydisperse spheres, between 0.33 (a generous lower bound: polydisperse random close
-    packing of this size range is about 0.35) and 0.42 (random loose packing); the reported value matches an independent Monte Carlo
+    packing of this size range is about 0.35) and 0.42 (random loose packing); the reported
+    value matches an independent Monte Carlo
     estimate (200k points, fixed seed) within 0.01."""
     pos, r, b = packing["pos"], packing["radius"], packing["boundary"]
     por = packing["stats"]["porosity_hull"]
@@ -159,9 +164,18 @@ def test_not_a_lattice(packing):
 def test_stats_keys(packing):
     """stats reports the numbers the lead needs, consistent with the arrays."""
     st = packing["stats"]
-    for key in ("n_contacts", "coordination_internal", "coordination_all", "porosity_hull",
-                "max_overlap_over_rmin", "mean_overlap_over_rmean", "overlap_stress_fraction",
-                "n_rattlers", "shell_core_rule", "porosity_definition"):
+    for key in (
+        "n_contacts",
+        "coordination_internal",
+        "coordination_all",
+        "porosity_hull",
+        "max_overlap_over_rmin",
+        "mean_overlap_over_rmean",
+        "overlap_stress_fraction",
+        "n_rattlers",
+        "shell_core_rule",
+        "porosity_definition",
+    ):
         assert key in st, key
     pairs, _ = rp.contact_pairs(packing["pos"], packing["radius"])
     assert st["n_contacts"] == len(pairs)
@@ -169,6 +183,7 @@ def test_stats_keys(packing):
 
 
 # --- contact and rattler detection on hand-made cases -----------------------------------
+
 
 def _cage(directions, dist=1.0 - 1e-6):
     """Unit sphere 0 (internal) at the origin, neighbours of radius 0.5 (boundary) at dist."""
@@ -181,8 +196,11 @@ def _cage(directions, dist=1.0 - 1e-6):
     return pos, radius, boundary
 
 
-FCC12 = [(a, b, 0) for a in (-1, 1) for b in (-1, 1)] + [(a, 0, b) for a in (-1, 1) for b in (-1, 1)] \
+FCC12 = (
+    [(a, b, 0) for a in (-1, 1) for b in (-1, 1)]
+    + [(a, 0, b) for a in (-1, 1) for b in (-1, 1)]
     + [(0, a, b) for a in (-1, 1) for b in (-1, 1)]
+)
 TETRA = [(1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1)]
 
 
@@ -234,10 +252,14 @@ def test_hemisphere_is_a_rattler():
     five on the equator plus one at the pole (closed hemisphere, margin 0) can be held by
     friction, so the validation's default (open hemisphere) does not flag it, while the
     generator's strict cage (min_margin = 1e-3) does -> [0]."""
-    cup = [(math.cos(a), math.sin(a), 0.3) for a in np.linspace(0, 2 * math.pi, 5, endpoint=False)] + [(0, 0, 1)]
+    cup = [
+        (math.cos(a), math.sin(a), 0.3) for a in np.linspace(0, 2 * math.pi, 5, endpoint=False)
+    ] + [(0, 0, 1)]
     pos, r, b = _cage(cup)
     assert list(rp.find_rattlers(pos, r, b)) == [0]
-    flat = [(math.cos(a), math.sin(a), 0.0) for a in np.linspace(0, 2 * math.pi, 5, endpoint=False)] + [(0, 0, 1)]
+    flat = [
+        (math.cos(a), math.sin(a), 0.0) for a in np.linspace(0, 2 * math.pi, 5, endpoint=False)
+    ] + [(0, 0, 1)]
     pos, r, b = _cage(flat)
     assert list(rp.find_rattlers(pos, r, b)) == []
     assert list(rp.find_rattlers(pos, r, b, min_margin=1e-3)) == [0]
@@ -251,6 +273,7 @@ def test_boundary_spheres_are_never_rattlers():
 
 
 # --- density control ------------------------------------------------------------------------
+
 
 @pytest.mark.slow
 def test_friction_loosens():

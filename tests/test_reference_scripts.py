@@ -7,15 +7,16 @@ them, the workbench version, the date) — any change to the model or protocol i
 script body fails. Also every committed run directory reads back and carries the packing
 hash of the committed packing.
 """
+
 import hashlib
 
 import pytest
 
 from conftest import ROOT
 from gem.engines import adapter
-from gem.rundir import read_run
-from gem.scene import load_scene
-from gem.verify import PROFILES, REFERENCE_RUNS, SCENES
+from gem.core.rundir import read_run
+from gem.core.scene import load_scene
+from gem.studies.verify import PROFILES, REFERENCE_RUNS, SCENES
 
 CASES = PROFILES["full"]["cases"]
 SCRIPT = {"yade": "yade_script.py", "liggghts": "in.gem"}

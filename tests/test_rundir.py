@@ -3,20 +3,28 @@
 - a written run reads back with identical floats (``%.17g``);
 - a write that fails half-way (a NaN in a column) leaves no directory and no temp files;
 - rewriting an existing run replaces it whole;
-- ``contacts.csv.gz`` is byte-identical for identical data (gzip mtime fixed).
+- ``contacts.parquet`` is byte-identical for identical data (no timestamps in it).
 """
+
 import json
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from gem.records import CONTACT_COLUMNS, STAGE_COLUMNS
-from gem.rundir import read_run, write_run
+from gem.core.records import CONTACT_COLUMNS, STAGE_COLUMNS
+from gem.core.rundir import read_run, write_run
 
 
 def tables(x=0.1):
-    stages = pd.DataFrame([{c: (x if c not in ("phase", "effort") else ("shear" if c == "phase" else 3)) for c in STAGE_COLUMNS}])
+    stages = pd.DataFrame(
+        [
+            {
+                c: (x if c not in ("phase", "effort") else ("shear" if c == "phase" else 3))
+                for c in STAGE_COLUMNS
+            }
+        ]
+    )
     stages = stages.rename(columns={"effort": "iterations"})
     stages["mu_sigma"] = np.nan  # undefined (isotropic) is allowed, written empty
     contacts = pd.DataFrame([{c: 1.0 / 3.0 for c in CONTACT_COLUMNS}])
@@ -56,8 +64,10 @@ def test_rewrite_replaces_whole_run(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
 
 
-def test_contacts_gzip_deterministic(tmp_path):
+def test_contacts_file_deterministic(tmp_path):
     stages, contacts = tables()
     write_run(tmp_path / "a", stages, contacts, {})
     write_run(tmp_path / "b", stages, contacts, {})
-    assert (tmp_path / "a" / "contacts.csv.gz").read_bytes() == (tmp_path / "b" / "contacts.csv.gz").read_bytes()
+    assert (tmp_path / "a" / "contacts.parquet").read_bytes() == (
+        tmp_path / "b" / "contacts.parquet"
+    ).read_bytes()

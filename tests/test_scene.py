@@ -4,38 +4,44 @@ Problem: the shipped fcc14 scene with one key broken at a time (by ``--set`` or 
 editing the TOML). Answer: ``gemwb check`` exits 2, prints no traceback, and the message
 names the key and the offending value; nothing is written.
 """
+
 import subprocess
 import sys
 
 import pytest
 
 from conftest import FCC14, RANDOM141, ROOT
-from gem.errors import BadInput
-from gem.scene import load_scene
+from gem.core.errors import BadInput
+from gem.core.scene import load_scene
 
 
 def gemwb(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "gem", *args], capture_output=True, text=True, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "gem", *args], capture_output=True, text=True, cwd=cwd
+    )
 
 
-@pytest.mark.parametrize("override,key", [
-    ("contact.kn=-1", "contact.kn"),
-    ("contact.kn=0", "contact.kn"),
-    ("contact.kt=-0.5", "contact.kt"),
-    ("contact.friction_deg=90", "contact.friction_deg"),
-    ("contact.friction_deg=-1", "contact.friction_deg"),
-    ("loading.p0=0", "loading.p0"),
-    ("loading.mu_sigma=1.5", "loading.mu_sigma"),
-    ("loading.increment=0", "loading.increment"),
-    ("loading.iso_increment=-0.1", "loading.iso_increment"),
-    ("loading.path=shear", "loading.path"),
-    ("boundary.rotation=spinning", "boundary.rotation"),
-    ("contact.kn=abc", "contact.kn"),
-    ("loading.max_stages=1.5", "loading.max_stages"),
-    ("contact.knn=1", "contact.knn"),
-    ("gem.tolerance=0", "gem.tolerance"),
-    ("yade.damping=1.0", "yade.damping"),
-])
+@pytest.mark.parametrize(
+    "override,key",
+    [
+        ("contact.kn=-1", "contact.kn"),
+        ("contact.kn=0", "contact.kn"),
+        ("contact.kt=-0.5", "contact.kt"),
+        ("contact.friction_deg=90", "contact.friction_deg"),
+        ("contact.friction_deg=-1", "contact.friction_deg"),
+        ("loading.p0=0", "loading.p0"),
+        ("loading.mu_sigma=1.5", "loading.mu_sigma"),
+        ("loading.increment=0", "loading.increment"),
+        ("loading.iso_increment=-0.1", "loading.iso_increment"),
+        ("loading.path=shear", "loading.path"),
+        ("boundary.rotation=spinning", "boundary.rotation"),
+        ("contact.kn=abc", "contact.kn"),
+        ("loading.max_stages=1.5", "loading.max_stages"),
+        ("contact.knn=1", "contact.knn"),
+        ("gem.tolerance=0", "gem.tolerance"),
+        ("yade.damping=1.0", "yade.damping"),
+    ],
+)
 def test_bad_values_exit_2_naming_the_key(override, key):
     r = gemwb("check", str(FCC14), "--set", override)
     assert r.returncode == 2
@@ -106,7 +112,10 @@ def test_bad_packing_is_reported_by_check(tmp_path):
 
 
 def test_defaults_are_explicit_and_overrides_typed(tmp_path):
-    s = load_scene(write(tmp_path, GOOD), ["loading.max_stages=7", "yade.density_scaling=true", "gem.geometry=small"])
+    s = load_scene(
+        write(tmp_path, GOOD),
+        ["loading.max_stages=7", "yade.density_scaling=true", "gem.geometry=small"],
+    )
     assert s.data["loading"]["max_stages"] == 7
     assert s.data["yade"]["density_scaling"] is True
     assert s.data["gem"]["geometry"] == "small"
@@ -128,3 +137,19 @@ def test_run_with_bad_scene_writes_nothing(tmp_path):
     r = gemwb("run", str(FCC14), "--set", "contact.kt=-1", "-o", str(out))
     assert r.returncode == 2 and not out.exists()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_mixed_control_needs_triaxial_and_a_strain_increment(tmp_path):
+    """loading.control = mixed: path must be triaxial and strain_increment > 0 (exit-2 class)."""
+    from gem.core.errors import BadInput
+    from gem.core.scene import load_scene
+
+    src = ROOT / "reference_runs" / "scenes" / "fcc14.toml"
+    with pytest.raises(BadInput, match="loading.control"):
+        load_scene(src, ["loading.control=mixed", "loading.strain_increment=1e-4"])
+    with pytest.raises(BadInput, match="loading.strain_increment"):
+        load_scene(src, ["loading.control=mixed", "loading.path=triaxial"])
+    ok = load_scene(
+        src, ["loading.control=mixed", "loading.path=triaxial", "loading.strain_increment=1e-4"]
+    )
+    assert ok.data["loading"]["control"] == "mixed"

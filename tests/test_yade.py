@@ -8,8 +8,9 @@ Scenes used here:
   fn = kn·L·ε; with V = (4/3)L³(1−ε)³ (octahedron of the boundary centres) and branch
   length L(1−ε) the Love–Weber stress is σ = 2·kn·L²·ε·(1−ε) / V
   = 3·kn·ε / (2·L·(1−ε)²).
-- ``fcc14``: the shipped scene (SPEC §3.1, d = 0.02 cm).
+- ``fcc14``: the shipped scene (docs/decisions.md §1, d = 0.02 cm).
 """
+
 from __future__ import annotations
 
 import json
@@ -23,16 +24,20 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from gem.core.rundir import read_run
+
 import gem
 from conftest import write_scene
 from gem.engines import yade as Y
-from gem.packing import Packing
+from gem.core.packing import Packing
 
 ROOT = Path(__file__).resolve().parents[1]
 FCC14 = ROOT / "reference_runs" / "scenes" / "fcc14.toml"
 
 pytestmark = pytest.mark.engine
-needs_yade = pytest.mark.skipif(not Y.available(), reason="yade is not installed (apt-get install yade; CI installs it)")
+needs_yade = pytest.mark.skipif(
+    not Y.available(), reason="yade is not installed (apt-get install yade; CI installs it)"
+)
 
 KN, KT = 142.2, 99.54
 R_IN, R_OUT = 0.01, 0.02
@@ -47,18 +52,41 @@ def _octa7(tmp_path: Path, p0: float = 0.06, extra: str = "") -> Path:
             xyz = [0.0, 0.0, 0.0]
             xyz[axis] = sign * L
             pos.append(xyz)
-    packing = Packing(pos=np.array(pos), radius=np.array([R_IN] + [R_OUT] * 6), boundary=np.array([False] + [True] * 6))
-    return write_scene(tmp_path, packing, name="octa7", kn=KN, kt=KT, friction_deg=25.0, p0=p0, iso_increment=p0,
-                       path="isotropic", increment=0.01, extra=f"[yade]\n{extra}\n")
+    packing = Packing(
+        pos=np.array(pos),
+        radius=np.array([R_IN] + [R_OUT] * 6),
+        boundary=np.array([False] + [True] * 6),
+    )
+    return write_scene(
+        tmp_path,
+        packing,
+        name="octa7",
+        kn=KN,
+        kt=KT,
+        friction_deg=25.0,
+        p0=p0,
+        iso_increment=p0,
+        path="isotropic",
+        increment=0.01,
+        extra=f"[yade]\n{extra}\n",
+    )
 
 
 def _run_script(script: Path, timeout=120) -> subprocess.CompletedProcess:
-    return subprocess.run(Y.command(script), cwd=script.parent, capture_output=True, text=True,
-                          timeout=timeout, stdin=subprocess.DEVNULL)
+    return subprocess.run(
+        Y.command(script),
+        cwd=script.parent,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        stdin=subprocess.DEVNULL,
+    )
 
 
 def _config(script_text: str) -> dict:
-    block = script_text[script_text.index("# ==== BEGIN CONFIG"):script_text.index("# ==== END CONFIG")]
+    block = script_text[
+        script_text.index("# ==== BEGIN CONFIG") : script_text.index("# ==== END CONFIG")
+    ]
     ns: dict = {}
     exec(block, ns)  # the block is plain literals
     return ns
@@ -66,7 +94,8 @@ def _config(script_text: str) -> dict:
 
 @needs_yade
 def test_version_from_binary():
-    """`yade --version` on Debian 12 prints "Yade version: 2023.02a"; version() returns that token."""
+    """`yade --version` on Debian 12 prints "Yade version: 2023.02a"; version() returns
+    that token."""
     v = Y.version()
     assert re.fullmatch(r"\d{4}\.\d{2}[a-z]?", v), v
 
@@ -77,16 +106,19 @@ def test_constant_kn_ks_for_polydisperse_pair(tmp_path):
     after the run every YADE interaction's i.phys.kn and i.phys.ks are read back.
     Answer: kn = 142.2 and ks = 99.54 (relative 1e-12) for all six pairs, although YADE's
     default (one material) would give kn = 2·E·R1·R2/(R1+R2), different for every radius pair."""
-    from gem.scene import load_scene
+    from gem.core.scene import load_scene
 
     scene = load_scene(_octa7(tmp_path))
     script = Y.export(scene, tmp_path / "x")
     text = script.read_text()
     hook = "O.run()\nO.wait()\n"
     assert hook in text
-    probe = ("import json as _j\n"
-             "_j.dump([[i.id1, i.id2, i.phys.kn, i.phys.ks, O.bodies[i.id1].shape.radius, O.bodies[i.id2].shape.radius]"
-             " for i in O.interactions if i.isReal], open('probe.json', 'w'))\n")
+    probe = (
+        "import json as _j\n"
+        "_j.dump([[i.id1, i.id2, i.phys.kn, i.phys.ks, "
+        "O.bodies[i.id1].shape.radius, O.bodies[i.id2].shape.radius]"
+        " for i in O.interactions if i.isReal], open('probe.json', 'w'))\n"
+    )
     script.write_text(text.replace(hook, hook + probe, 1))
     res = _run_script(script)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
@@ -105,7 +137,7 @@ def test_octa7_isotropic_stage_matches_spring_answer(tmp_path):
     ε ≈ 0.06·2·0.03/(3·142.2) = 8.4388e-6, to 1e-3 relative; each of the 6 contacts has
     fn = kn·overlap, overlap = L·ε; the run dir's stress (recomputed from contacts) agrees."""
     from gem.engines.dem import run_dem
-    from gem.scene import load_scene
+    from gem.core.scene import load_scene
 
     scene = load_scene(_octa7(tmp_path), ["yade.stress_tol=1e-5", "yade.unbalanced_tol=1e-6"])
     out = run_dem(scene, Y, tmp_path / "run")
@@ -124,7 +156,7 @@ def test_octa7_isotropic_stage_matches_spring_answer(tmp_path):
         assert row[col] == pytest.approx(e, rel=1e-3)
     for col in ("sx", "sy", "sz"):
         assert row[col] == pytest.approx(sigma, rel=1e-3)
-    c = pd.read_csv(out / "contacts.csv.gz")
+    c = read_run(out).contacts
     assert len(c) == 6
     np.testing.assert_allclose(c["fn"], KN * c["overlap"], rtol=1e-9)
     np.testing.assert_allclose(c["overlap"], L * row["ex"], rtol=1e-6)
@@ -135,13 +167,17 @@ def test_octa7_isotropic_stage_matches_spring_answer(tmp_path):
 def test_fcc14_strain_driven_sanity_figure(tmp_path):
     """Problem: fcc14 (d = 0.02, kn 142.2, kt 99.54, 25 deg, damping 0.8) driven by strain
     along the proportional path to E = (1e-3, 1e-3, 3e-3) in 30 equal stages, relaxed to
-    unbalanced 1e-4 at each. Answer (SPEC §7, YADE and LIGGGHTS agree to 0.05 %):
+    unbalanced 1e-4 at each. Answer (docs/engines.md, YADE and LIGGGHTS agree to 0.05 %):
     sigma_x = 27.470, sigma_z = 61.010 (compression positive, V = current cube volume), to 1e-3."""
-    from gem.scene import load_scene
+    from gem.core.scene import load_scene
 
     scene = load_scene(FCC14)
     n = 30
-    script = Y.export(scene, tmp_path, strain_stages=[(1e-3 * k / n, 1e-3 * k / n, 3e-3 * k / n) for k in range(1, n + 1)])
+    script = Y.export(
+        scene,
+        tmp_path,
+        strain_stages=[(1e-3 * k / n, 1e-3 * k / n, 3e-3 * k / n) for k in range(1, n + 1)],
+    )
     res = _run_script(script)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     raw = Y.parse(tmp_path)
@@ -159,20 +195,24 @@ def test_exported_script_text(tmp_path):
     poisson = kt/kn; blocks boundary DOFs 'xyzXYZ'; PyRunner with initRun=True; its CONFIG
     block holds the scene's kn, kt, friction and the full [yade] settings; the targets file
     holds stage_targets(scene) exactly; the packing is copied byte for byte."""
-    from gem.loadpath import stage_targets
-    from gem.scene import load_scene
+    from gem.core.loadpath import stage_targets
+    from gem.core.scene import load_scene
 
     scene = load_scene(FCC14, ["yade.damping=0.7"])
     script = Y.export(scene, tmp_path)
     text = script.read_text()
-    header = text[:text.index("#  Run:")]
+    header = text[: text.index("#  Run:")]
     assert "fcc14" in header and f"gem-workbench {gem.__version__}" in header
     assert '"damping": 0.7' in header and "yade.damping=0.7" in header
     assert "GravityEngine" not in text
-    assert "young=KN / rad" in text and "poisson=POISSON" in text and "POISSON = KT / KN if KT > 0.0" in text
+    assert (
+        "young=KN / rad" in text
+        and "poisson=POISSON" in text
+        and "POISSON = KT / KN if KT > 0.0" in text
+    )
     assert 'blockedDOFs = "xyzXYZ"' in text
     assert "initRun=True" in text
-    assert "NewtonIntegrator(damping=S[\"damping\"])" in text
+    assert 'NewtonIntegrator(damping=S["damping"])' in text
     cfg = _config(text)
     assert (cfg["KN"], cfg["KT"], cfg["FRICTION_DEG"]) == (142.2, 99.54, 25.0)
     assert cfg["SETTINGS"]["damping"] == 0.7
@@ -195,10 +235,13 @@ def test_stage_budget_ends_path_and_parallel_runs_do_not_collide(tmp_path):
     YADE TCP prompt and XML-RPC ports (bind-and-retry from 9000 / 21000) differ between
     the two; the starved run ends `stage_not_reached` with its one row converged = 0 and
     no contacts recorded, the other `path_complete`."""
-    from gem.scene import load_scene
+    from gem.core.scene import load_scene
 
     ok = Y.export(load_scene(_octa7(tmp_path)), tmp_path / "ok")
-    starved = Y.export(load_scene(FCC14, ["yade.max_steps_per_stage=100", "loading.max_stages=1"]), tmp_path / "starved")
+    starved = Y.export(
+        load_scene(FCC14, ["yade.max_steps_per_stage=100", "loading.max_stages=1"]),
+        tmp_path / "starved",
+    )
     results = {}
 
     def go(name, script):
@@ -213,8 +256,10 @@ def test_stage_budget_ends_path_and_parallel_runs_do_not_collide(tmp_path):
     for name, res in results.items():
         assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
         log = res.stdout + res.stderr
-        ports[name] = (re.search(r"TCP python prompt on \S+:(\d+)", log).group(1),
-                       re.search(r"XMLRPC info provider on http://\S+:(\d+)", log).group(1))
+        ports[name] = (
+            re.search(r"TCP python prompt on \S+:(\d+)", log).group(1),
+            re.search(r"XMLRPC info provider on http://\S+:(\d+)", log).group(1),
+        )
     assert ports["ok"][0] != ports["starved"][0] and ports["ok"][1] != ports["starved"][1]
     a, b = Y.parse(ok.parent), Y.parse(starved.parent)
     assert a.end_reason == "path_complete" and list(a.stages["converged"]) == [1]
@@ -226,8 +271,8 @@ def test_stage_budget_ends_path_and_parallel_runs_do_not_collide(tmp_path):
 def test_script_error_exits_nonzero(tmp_path):
     """Problem: an exported octa7 whose targets.csv lost its columns. Answer: YADE exits 1
     (a Python error in the script), and parse() refuses the directory (EngineError)."""
-    from gem.errors import EngineError
-    from gem.scene import load_scene
+    from gem.core.errors import EngineError
+    from gem.core.scene import load_scene
 
     script = Y.export(load_scene(_octa7(tmp_path)), tmp_path / "x")
     (script.parent / "targets.csv").write_text("stage,phase\n1,isotropic\n")
@@ -253,11 +298,15 @@ def test_fcc14_matches_gem_through_first_slip(tmp_path, mu):
     max 1.2e-4 / 2.1e-4), and YADE reaches every stage GEM reaches. The 36 exactly
     touching pairs of the packing are all loaded contacts from stage 1 on in both."""
     from gem.engines import run
-    from gem.scene import load_scene
+    from gem.core.scene import load_scene
 
     scene = load_scene(FCC14, [f"loading.mu_sigma={mu}", "loading.max_stages=30"])
-    y = pd.read_csv(run(scene, "yade", tmp_path / "yade") / "stages.csv").set_index("stage", drop=False)
-    g = pd.read_csv(run(scene, "gem", tmp_path / "gem") / "stages.csv").set_index("stage", drop=False)
+    y = pd.read_csv(run(scene, "yade", tmp_path / "yade") / "stages.csv").set_index(
+        "stage", drop=False
+    )
+    g = pd.read_csv(run(scene, "gem", tmp_path / "gem") / "stages.csv").set_index(
+        "stage", drop=False
+    )
     assert y.loc[1, "n_contacts"] == g.loc[1, "n_contacts"] == 36
     fy, fg = _first_slip(y), _first_slip(g)
     assert abs(fy - fg) <= 1, (fy, fg)

@@ -2,8 +2,9 @@
 
 ``run(scene, engine, out_dir)`` is the one entry point: it validates nothing itself (the
 scene is already validated), runs the engine and writes the run directory through
-:func:`gem.rundir.write_run`.
+:func:`gem.core.rundir.write_run`.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -13,13 +14,12 @@ import sys
 from pathlib import Path
 
 from gem import __version__ as WORKBENCH_VERSION
-
-ENGINES = ("gem", "yade", "liggghts")
+from gem.core.constants import ENGINES  # noqa: F401  (re-exported: gem.engines.ENGINES)
 
 
 def adapter(name: str):
     if name not in ENGINES:
-        from gem.errors import BadInput
+        from gem.core.errors import BadInput
 
         raise BadInput(f"unknown engine (choose {', '.join(ENGINES)})", key="--engine", value=name)
     return importlib.import_module(f"gem.engines.{name}")
@@ -30,12 +30,15 @@ def now_iso() -> str:
 
 
 def base_meta(scene, engine: str, engine_version: str, settings: dict) -> dict:
-    """The part of meta.json every engine writes (SPEC §4)."""
+    """The part of meta.json every engine writes (docs/formats.md §3)."""
     import hashlib
 
+    packing_bytes = scene.packing_path.read_bytes()
     return {
         "packing_file": scene.packing_path.name,
-        "packing_sha256": hashlib.sha256(scene.packing_path.read_bytes()).hexdigest(),
+        "packing_sha256": hashlib.sha256(packing_bytes).hexdigest(),
+        # sphere count (data rows of the packing CSV): the output.contacts rule needs it
+        "n_spheres": sum(1 for ln in packing_bytes.splitlines()[1:] if ln.strip()),
         "engine": engine,
         "engine_version": engine_version,
         "workbench_version": WORKBENCH_VERSION,

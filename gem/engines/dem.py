@@ -2,13 +2,15 @@
 
 Engine adapters (:mod:`gem.engines.yade`, :mod:`gem.engines.liggghts`) export a
 standalone script and parse its outputs into the neutral :class:`RawRun` tables
-(docs/engine-contract.md). Everything else — the subprocess under a time limit, the log,
+(docs/engines.md). Everything else — the subprocess under a time limit, the log,
 recomputing the stress from contacts with the shared Love–Weber implementation,
 checking it against the engine's own, slip flags, invariants and the atomic run-dir
 write — is done here, once, for both engines.
 """
+
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -20,13 +22,47 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from gem import records
-from gem.errors import EngineError
+from gem.core import records
+from gem.core.errors import EngineError
 from gem.engines import base_meta, now_iso
-from gem.rundir import write_run
+from gem.core.rundir import write_run
 
 END_REASONS = ("path_complete", "stage_not_reached", "strain_runaway", "max_stages")
 LOG_NAME = "engine.log"
+
+
+# the neutral raw tables every DEM adapter parses its engine's output into (RawRun)
+RAW_STAGE_TABLE = [
+    "stage",
+    "phase",
+    "target_sx",
+    "target_sy",
+    "target_sz",
+    "ex",
+    "ey",
+    "ez",
+    "sx",
+    "sy",
+    "sz",
+    "steps",
+    "unbalanced",
+    "converged",
+    "wall_s",
+]
+RAW_CONTACT_TABLE = [
+    "stage",
+    "id1",
+    "id2",
+    "fx",
+    "fy",
+    "fz",
+    "nx",
+    "ny",
+    "nz",
+    "fn",
+    "ft",
+    "overlap",
+]
 
 
 @dataclass
@@ -47,13 +83,33 @@ def log_tail(path: Path, n: int = 30) -> str:
     return "\n".join(lines[-n:])
 
 
+def _die_with_parent() -> None:
+    """In the child before exec: SIGKILL when the thread that started it dies (Linux
+    PR_SET_PDEATHSIG), so an engine never outlives a killed sweep worker and its time
+    limit. The starting thread waits on the engine, so the signal cannot come early."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux/glibc: the time limit still applies
+        pass
+
+
 def run_subprocess(argv, cwd: Path, log: Path, timeout_s: float) -> float:
     """Run argv in its own process group; kill the whole group on timeout. Returns wall time."""
     t0 = time.perf_counter()
     env = dict(os.environ, OMP_NUM_THREADS="1")
     with open(log, "wb") as fh:
-        proc = subprocess.Popen(argv, cwd=cwd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True, env=env)
+        proc = subprocess.Popen(
+            argv,
+            cwd=cwd,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            env=env,
+            preexec_fn=_die_with_parent,
+        )
         try:
             rc = proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
@@ -69,11 +125,16 @@ def run_subprocess(argv, cwd: Path, log: Path, timeout_s: float) -> float:
     return time.perf_counter() - t0
 
 
-def assemble(scene, raw: RawRun, packing, slip_eps: float) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
-    """Neutral raw tables -> SPEC stages/contacts, stress recomputed from the contacts;
+def assemble(
+    scene, raw: RawRun, packing, slip_eps: float
+) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
+    """Neutral raw tables -> stages/contacts (docs/formats.md §3), stress recomputed from the
+    contacts (docs/model.md §6);
     slip flags with the engine's ``slip_eps`` (recorded in meta.json)."""
-    from gem.measures import hull_volume
+    from gem.core.loadpath import stage_targets
+    from gem.core.measures import hull_volume
 
+    control = stage_targets(scene).set_index("stage")[["control", "target_ez"]]
     friction = scene.data["contact"]["friction_deg"]
     p0 = scene.data["loading"]["p0"]
     boundary_ids = np.flatnonzero(packing.boundary)
@@ -90,26 +151,54 @@ def assemble(scene, raw: RawRun, packing, slip_eps: float) -> tuple[pd.DataFrame
         pos = positions_by_stage[row.stage].sort_values("id")
         xyz = pos[["x", "y", "z"]].to_numpy()
         i1, i2 = c["id1"].to_numpy(int), c["id2"].to_numpy(int)
-        table = records.contact_table(row.stage, i1, i2, c[["fx", "fy", "fz"]].to_numpy(),
-                                      c[["nx", "ny", "nz"]].to_numpy(), xyz[i2] - xyz[i1],
-                                      c["overlap"].to_numpy(), friction, eps=slip_eps)
+        table = records.contact_table(
+            row.stage,
+            i1,
+            i2,
+            c[["fx", "fy", "fz"]].to_numpy(),
+            c[["nx", "ny", "nz"]].to_numpy(),
+            xyz[i2] - xyz[i1],
+            c["overlap"].to_numpy(),
+            friction,
+            eps=slip_eps,
+        )
         volume = hull_volume(xyz[boundary_ids])
         rec, previous = records.stage_row(
-            stage=int(row.stage), phase=row.phase, targets=(row.target_sx, row.target_sy, row.target_sz),
-            contacts=table, strain=(row.ex, row.ey, row.ez), volume=volume, previous_sliding=previous,
-            converged=True, effort_name="steps", effort=int(row.steps), residual=float(row.unbalanced),
-            wall_s=float(row.wall_s))
+            stage=int(row.stage),
+            phase=row.phase,
+            targets=(row.target_sx, row.target_sy, row.target_sz),
+            contacts=table,
+            strain=(row.ex, row.ey, row.ez),
+            volume=volume,
+            previous_sliding=previous,
+            converged=True,
+            effort_name="steps",
+            effort=int(row.steps),
+            residual=float(row.unbalanced),
+            wall_s=float(row.wall_s),
+        )
         check = max(abs(rec[k] - getattr(row, k)) for k in ("sx", "sy", "sz")) / p0
         worst_check = max(worst_check, check)
         rec.update(engine_sx=float(row.sx), engine_sy=float(row.sy), engine_sz=float(row.sz))
+        if int(row.stage) in control.index:  # mixed control: stages matched by target_ez
+            rec.update(
+                control=str(control.at[int(row.stage), "control"]),
+                target_ez=float(control.at[int(row.stage), "target_ez"]),
+            )
         stage_rows.append(rec)
         contact_tables.append(table)
     stages = pd.DataFrame(stage_rows)
-    contacts = pd.concat(contact_tables, ignore_index=True) if contact_tables else pd.DataFrame(columns=records.CONTACT_COLUMNS)
+    contacts = (
+        pd.concat(contact_tables, ignore_index=True)
+        if contact_tables
+        else pd.DataFrame(columns=records.CONTACT_COLUMNS)
+    )
     failed = raw.stages[raw.stages["converged"] == 0]
     info = {
         "stress_check_max_rel": worst_check,
-        "stress_check_note": "max over stages of |sigma(Love-Weber from contacts) - sigma(engine)| / p0",
+        "stress_check_note": (
+            "max over stages of |sigma(Love-Weber from contacts) - sigma(engine)| / p0"
+        ),
         "last_converged_stage": int(conv["stage"].max()) if len(conv) else 0,
         "failed_stage": int(failed["stage"].iloc[0]) if len(failed) else None,
         "failed_stage_steps": int(failed["steps"].iloc[0]) if len(failed) else None,
@@ -120,7 +209,7 @@ def assemble(scene, raw: RawRun, packing, slip_eps: float) -> tuple[pd.DataFrame
 
 def run_dem(scene, adapter, out_dir: Path, *, progress: bool | None = None) -> Path:
     """Export, run under the time limit, parse, recompute, write the run dir atomically."""
-    from gem.packing import read_packing
+    from gem.core.packing import read_packing
 
     if not adapter.available():
         raise EngineError(f"{adapter.NAME} is not installed (run `make setup` as root)")
@@ -139,17 +228,28 @@ def run_dem(scene, adapter, out_dir: Path, *, progress: bool | None = None) -> P
         except EngineError:
             raise
         except Exception as exc:  # unreadable output is an engine failure, not a result
-            raise EngineError(f"could not read {adapter.NAME} output: {exc}", log_tail(log)) from exc
+            raise EngineError(
+                f"could not read {adapter.NAME} output: {exc}", log_tail(log)
+            ) from exc
         if raw.end_reason not in END_REASONS:
-            raise EngineError(f"{adapter.NAME} reported an unknown end reason {raw.end_reason!r}", log_tail(log))
+            raise EngineError(
+                f"{adapter.NAME} reported an unknown end reason {raw.end_reason!r}", log_tail(log)
+            )
         stages, contacts, info = assemble(scene, raw, packing, settings["slip_eps"])
         info["slip_eps"] = settings["slip_eps"]
         meta.update(info)
         meta.update(raw.extra_meta)
-        meta.update(end_reason=raw.end_reason, end_detail=raw.end_detail, exit_status=0,
-                    end_time=now_iso(), wall_s=wall, script=script.name, log=LOG_NAME)
+        meta.update(
+            end_reason=raw.end_reason,
+            end_detail=raw.end_detail,
+            exit_status=0,
+            end_time=now_iso(),
+            wall_s=wall,
+            script=script.name,
+            log=LOG_NAME,
+        )
         # the script, the data it reads and the log; raw per-stage tables are superseded
-        # by stages.csv / contacts.csv.gz and stay out of the run dir (size). Long logs
+        # by stages.csv / contacts.parquet and stay out of the run dir (size). Long logs
         # (LIGGGHTS prints a few lines per `run`: ~6 MB for random141) are kept gzipped.
         files = {p.name: p for p in work.iterdir() if p.is_file()}
         if log.stat().st_size > 1_000_000:
@@ -159,3 +259,155 @@ def run_dem(scene, adapter, out_dir: Path, *, progress: bool | None = None) -> P
             files[LOG_NAME + ".gz"] = gzip.compress(log.read_bytes(), mtime=0)
             meta["log"] = LOG_NAME + ".gz"
         return write_run(out_dir, stages, contacts, meta, files)
+
+
+# --------------------------------------------------------------------------- settings
+# What the DEM settings mean, once for both engines (docs/model.md, DEM settings). The
+# exporters write these numbers into their standalone scripts; no script recomputes them.
+
+
+def sphere_masses(radius, density: float, density_scaling: bool) -> np.ndarray:
+    """Mass of every sphere: density × volume, or with ``density_scaling`` the mass of the
+    mean sphere volume for every sphere (one critical step for all; mass does not enter a
+    quasi-static answer)."""
+    vol = 4.0 / 3.0 * np.pi * np.asarray(radius, float) ** 3
+    if density_scaling:
+        return np.full(len(vol), float(density) * float(vol.mean()))
+    return float(density) * vol
+
+
+def critical_timestep(m_min: float, kn: float, kt: float) -> float:
+    """dt_crit = 2/ω_max of the stiffest contact between the two lightest free spheres:
+    ω_max² = 2 k_max / m_min (reduced mass m/2), k_max = max(kn, 3.5 kt) (a tangential
+    spring moves the contact point by translation and rotation: 1/m + r²/I = 3.5/m for a
+    solid sphere). ``timestep_factor`` multiplies this in every engine."""
+    return math.sqrt(2.0 * m_min / max(kn, 3.5 * kt))
+
+
+def affine_stiffness(pos, radius, kn: float, kt: float, volume: float) -> tuple[np.ndarray, int]:
+    """dσ_i/dε_k (compression positive) if every sphere followed the boundary strain:
+    D_ik = (1/V) Σ_c |l|² [(kn − kt) n_i² n_k² + kt δ_ik n_i²] over the touching pairs
+    (gap ≤ 1e-6 (r1 + r2)) of the start state. Returns (D, number of pairs)."""
+    from gem.core.packing import contact_pairs
+
+    pos = np.asarray(pos, float)
+    pairs, _ = contact_pairs(pos, radius, 1e-6)
+    if len(pairs) == 0:
+        return np.zeros((3, 3)), 0
+    l = pos[pairs[:, 1]] - pos[pairs[:, 0]]  # noqa: E741
+    ll = np.einsum("ci,ci->c", l, l)
+    n2 = l**2 / ll[:, None]
+    d = (kn - kt) * np.einsum("c,ci,ck->ik", ll, n2, n2) + kt * np.diag(ll @ n2)
+    return d / volume, len(pairs)
+
+
+def servo_modulus(pos, radius, kn: float, kt: float, volume: float, setting: float = 0.0):
+    """The stress servo's M in ε_i += servo_gain (T_i − σ_i)/M, one formula for both engines:
+    the largest eigenvalue of the affine (Voigt) stiffness, an upper bound of the packing's
+    tangent stiffness, so servo_gain ≤ 1 does not overshoot quasi-statically; a setting > 0
+    replaces it; never below kn / (2 r_max) / 10 (a packing without initial contacts still
+    moves). Returns (M, a sentence saying where it came from)."""
+    if setting > 0:
+        return float(setting), "setting"
+    d, n_pairs = affine_stiffness(pos, radius, kn, kt, volume)
+    floor = kn / (2.0 * float(np.max(radius))) / 10.0
+    est = float(np.linalg.eigvalsh(d).max()) if n_pairs else 0.0
+    if est < floor:
+        return floor, f"floor kn / (2 r_max) / 10 ({n_pairs} touching pairs)"
+    return est, f"largest eigenvalue of the affine stiffness of {n_pairs} touching pairs"
+
+
+# Explicit integration of the damped contact network is stable only below 2/ω_max of its
+# highest mode; the tangential dashpots lower that limit further. Measured on the n = 3 FCC
+# block (LIGGGHTS, tangential damping 0.2): settles at dt = 0.45·2/ω_max, not at 0.47 or
+# 0.50 (docs/model.md, DEM settings). dt is capped at this fraction of 2/ω_max; on fcc14
+# (0.37) and random141 (0.27 unscaled, 0.375 scaled) the cap is inactive.
+STABLE_FRACTION = 0.4
+
+
+def highest_frequency(packing, kn: float, kt: float, mass, free_boundary_rotation: bool):
+    """ω_max of the contact network of the start state (touching pairs, constant kn and kt,
+    translations and rotations of every sphere that is integrated; I = 0.4 m r²), from the
+    largest eigenvalue of M^-1/2 K M^-1/2 by Lanczos on a matrix-free product (O(contacts)).
+    0.0 when nothing is free or nothing touches."""
+    from scipy.sparse.linalg import LinearOperator, eigsh
+
+    from gem.core.packing import contact_pairs
+
+    pos, rad = np.asarray(packing.pos, float), np.asarray(packing.radius, float)
+    pairs, _ = contact_pairs(pos, rad, 1e-6)
+    n_s = len(rad)
+    free = np.zeros((n_s, 6), bool)
+    free[~packing.boundary] = True
+    if free_boundary_rotation:
+        free[packing.boundary, 3:] = True
+    dofs = np.flatnonzero(free.ravel())
+    if len(pairs) == 0 or len(dofs) == 0:
+        return 0.0
+    i, j = pairs[:, 0], pairs[:, 1]
+    normal = pos[j] - pos[i]
+    normal /= np.linalg.norm(normal, axis=1)[:, None]
+    m = np.asarray(mass, float)
+    inv_sqrt = np.repeat(1.0 / np.sqrt(np.stack([m, 0.4 * m * rad**2], axis=1)), 3, axis=1)
+    inv_sqrt = inv_sqrt.ravel()[dofs]
+
+    def matvec(x):
+        full = np.zeros(6 * n_s)
+        full[dofs] = np.ravel(x) * inv_sqrt
+        u, th = full.reshape(n_s, 6)[:, :3], full.reshape(n_s, 6)[:, 3:]
+        # contact-point displacement of j relative to i (rotations turn the contact points)
+        delta = u[j] - u[i] + np.cross(normal, rad[i, None] * th[i] + rad[j, None] * th[j])
+        dn = np.einsum("ci,ci->c", delta, normal)[:, None] * normal
+        f = kn * dn + kt * (delta - dn)
+        torque = -np.cross(normal, f)
+        out = np.empty((n_s, 6))
+        for k in range(3):  # scatter-add by bincount (np.add.at is ~10x slower)
+            out[:, k] = np.bincount(j, f[:, k], n_s) - np.bincount(i, f[:, k], n_s)
+            out[:, 3 + k] = np.bincount(i, rad[i] * torque[:, k], n_s) + np.bincount(
+                j, rad[j] * torque[:, k], n_s
+            )
+        return out.ravel()[dofs] * inv_sqrt
+
+    n = len(dofs)
+    if n <= 12:
+        lam = np.linalg.eigvalsh(np.column_stack([matvec(e) for e in np.eye(n)])).max()
+    else:
+        op = LinearOperator((n, n), matvec=matvec, dtype=float)
+        lam = eigsh(op, k=1, which="LA", tol=1e-6, return_eigenvectors=False, v0=np.ones(n))[0]
+    return math.sqrt(max(float(lam), 0.0))
+
+
+def derived_settings(packing, contact: dict, settings: dict, rotation: str = "fixed") -> dict:
+    """The numbers both DEM scripts use: masses, dt, servo modulus (see the functions above).
+
+    ``settings`` is the engine's table of the scene (timestep_factor, density,
+    density_scaling, servo_modulus when the engine has it).
+    """
+    from gem.core.measures import hull_volume
+
+    kn, kt = float(contact["kn"]), float(contact["kt"])
+    mass = sphere_masses(packing.radius, settings["density"], settings["density_scaling"])
+    free = ~packing.boundary if (~packing.boundary).any() else packing.boundary
+    m_min = float(mass[free].min())
+    dt_crit = critical_timestep(m_min, kn, kt)
+    omega = highest_frequency(packing, kn, kt, mass, rotation == "free")
+    dt = float(settings["timestep_factor"]) * dt_crit
+    dt_stable = STABLE_FRACTION * 2.0 / omega if omega > 0 else math.inf
+    v0 = float(hull_volume(packing.pos[packing.boundary]))
+    modulus, source = servo_modulus(
+        packing.pos, packing.radius, kn, kt, v0, float(settings.get("servo_modulus", 0.0))
+    )
+    return {
+        "mass": mass,
+        "mass_min": m_min,
+        "mass_max": float(mass.max()),
+        "dt_crit": dt_crit,
+        "dt": min(dt, dt_stable),
+        "dt_formula": "dt = min(timestep_factor * sqrt(2 m_min / max(kn, 3.5 kt)), "
+        f"{STABLE_FRACTION} * 2 / omega_max)",
+        "omega_max": omega,
+        "dt_capped": bool(dt_stable < dt),
+        "servo_modulus": modulus,
+        "servo_modulus_source": source,
+        "v0": v0,
+    }

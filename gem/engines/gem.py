@@ -1,4 +1,5 @@
 """The GEM reference engine: run a scene in-process and write its run directory."""
+
 from __future__ import annotations
 
 import os
@@ -10,14 +11,19 @@ import numpy as np
 import pandas as pd
 
 from gem import __version__ as WORKBENCH_VERSION
-from gem import records
+from gem.core import records
 from gem.engines import base_meta, now_iso
-from gem.errors import EngineError
-from gem.loadpath import stage_targets
-from gem.measures import spring_energy
-from gem.packing import read_packing
-from gem.rundir import write_run
-from gem.solver.path import models_rotations, run_path
+from gem.core.errors import EngineError
+from gem.core.loadpath import stage_targets
+from gem.core.measures import spring_energy
+from gem.core.packing import read_packing
+from gem.core.rundir import write_run
+from gem.core.measures import friction_coefficient, hull_volume
+from gem.core.loadpath import boundary_centre
+from gem.solver import kinematics
+from gem.solver.path import StageTarget, run_path
+from gem.solver.settings import Settings
+from gem.solver.stage import Model
 
 NAME = "gem"
 
@@ -32,6 +38,81 @@ def show_progress(progress: bool | None) -> bool:
     return sys.stderr.isatty() and not os.environ.get("CI")
 
 
+def models_rotations(scene) -> bool:
+    """Rotations carry stiffness only through tangential springs: without friction or kt,
+    the rotational DOFs are not modelled at all (no regularisation of a null space)."""
+    c = scene.data["contact"]
+    return scene.data["gem"]["rotations"] == "always" or (c["kt"] > 0 and c["friction_deg"] > 0)
+
+
+def solver_settings(scene) -> Settings:
+    """The scene's [gem] table (and boundary rotation) as the solver's settings record."""
+    g = scene.data["gem"]
+    return Settings(
+        tolerance=g["tolerance"],
+        max_iterations=g["max_iterations"],
+        max_halvings=g["max_halvings"],
+        small=g["geometry"] == "small",
+        max_strain_increment=g["max_strain_increment"],
+        jump_factor=g["jump_factor"],
+        rotations=models_rotations(scene),
+        boundary_rotation_free=scene.data["boundary"]["rotation"] == "free",
+        path_tolerance=g["path_tolerance"],
+        deadline=time.monotonic() + g["timeout_s"] if g.get("timeout_s") else None,
+    )
+
+
+def solver_model(scene, packing) -> Model:
+    """The packing and contact law as arrays. Coordinates about the boundary centre: overlaps
+    are differences of nearly equal distances, and a scene placed far from the origin would
+    otherwise lose digits to the absolute coordinates (residual floor eps·|x|/overlap)."""
+    c = scene.data["contact"]
+    ref = packing.pos - boundary_centre(packing)
+    law = kinematics.ContactLaw(
+        kn=c["kn"],
+        kt=c["kt"],
+        mu=friction_coefficient(c["friction_deg"]),
+        touch_tol=scene.data["gem"]["touch_tol"],
+    )
+    return Model(
+        radius=packing.radius,
+        boundary=packing.boundary,
+        ref_pos=ref,
+        volume0=hull_volume(ref[packing.boundary]),
+        law=law,
+        p_scale=scene.data["loading"]["p0"],
+    )
+
+
+def solver_targets(targets) -> list[StageTarget]:
+    """Stage targets as records: a "mixed" stage prescribes ε_z (contracts: target_ez)."""
+    stress = targets[["target_sx", "target_sy", "target_sz"]].to_numpy(float)
+    control = targets["control"].to_numpy() if "control" in targets else None
+    ez = targets["target_ez"].to_numpy(float) if "target_ez" in targets else None
+    out = []
+    for i, (stage, phase) in enumerate(zip(targets["stage"], targets["phase"])):
+        mixed = control is not None and control[i] == "mixed"
+        out.append(
+            StageTarget(
+                int(stage),
+                str(phase),
+                stress[i],
+                np.array([False, False, mixed]),
+                np.array([0.0, 0.0, ez[i] if mixed else 0.0]),
+            )
+        )
+    return out
+
+
+def scene_path(scene, packing, targets, ws=None):
+    """Run the solver on a scene: yields (StageOutcome, Model) per stage (used by the tests)."""
+    model = solver_model(scene, packing)
+    frozen = np.zeros(packing.n, bool)
+    frozen[packing.rattlers] = True
+    for out in run_path(model, solver_settings(scene), solver_targets(targets), frozen, ws):
+        yield out, model
+
+
 def end_of_path(scene, targets, last_ok: int) -> tuple[str, str]:
     load = scene.data["loading"]
     n_shear = int((targets["phase"] == "shear").sum())
@@ -44,50 +125,104 @@ def end_of_path(scene, targets, last_ok: int) -> tuple[str, str]:
 
 def simulate(scene, *, progress: bool | None = None):
     """Run the scene; returns (stages DataFrame, contacts DataFrame, meta dict)."""
+    from gem.core.packing import contact_pairs
+    from gem.solver.path import make_workspace
+
     packing = read_packing(scene.packing_path, touch_tol=scene.data["gem"]["touch_tol"])
     targets = stage_targets(scene)
     c = scene.data["contact"]
     t0 = time.perf_counter()
     rows, tables = [], []
     previous: set = set()
-    end_reason, end_detail, prob = None, "", None
+    end_reason, end_detail, end_info = None, "", {}
     bar = None
     if show_progress(progress):
         from tqdm import tqdm
 
         bar = tqdm(total=len(targets), desc=f"gem {scene.name}", unit="stage", leave=False)
     total_iterations = 0
-    from gem.packing import contact_pairs
-
     touching, _ = contact_pairs(packing.pos, packing.radius, scene.data["gem"]["touch_tol"])
-    for out, prob in run_path(scene, packing, targets, timeout_s=scene.data["gem"]["timeout_s"]):
+    model = solver_model(scene, packing)
+    settings = solver_settings(scene)
+    frozen = np.zeros(packing.n, bool)
+    frozen[packing.rattlers] = True
+    ws = make_workspace(model, settings, frozen)
+    detached_spans: list[dict] = []  # runs of stages with the same detached spheres
+    for out, model in scene_path(scene, packing, targets, ws):
         total_iterations += out.iterations
         if not out.converged and len(touching) == 0:
-            end_reason = "loss_of_stability"
-            end_detail = ("no contact in the initial packing (no pair within gem.touch_tol of touching): "
-                          "nothing carries load, a quasi-static method cannot start")
+            end_reason = "no_equilibrium"
+            end_detail = (
+                "no contact in the initial packing (no pair within gem.touch_tol of touching): "
+                "nothing carries load, a quasi-static method cannot start"
+            )
             break
         if not out.converged:
             if out.reason == "wall-clock limit":
-                raise EngineError(f"gem: wall-clock limit gem.timeout_s = {scene.data['gem']['timeout_s']:g} s reached at stage {out.stage}")
-            end_reason = "loss_of_stability"
+                raise EngineError(
+                    f"gem: wall-clock limit gem.timeout_s = {scene.data['gem']['timeout_s']:g} s"
+                    f" reached at stage {out.stage}"
+                )
+            end_reason, end_info = out.end or ("no_equilibrium", {})
             ratio = rows[-1]["stress_ratio"] if rows else 0.0
-            end_detail = (f"stage {out.stage} ({out.phase}) has no equilibrium after {out.substeps} sub-steps: "
-                          f"{out.reason}; last converged stage {rows[-1]['stage'] if rows else 0} at tau_oct/p = {ratio:.6g}")
+            tangent = end_info.get("tangent_ratio"), end_info.get("tangent_ratio_next")
+            end_detail = (
+                f"stage {out.stage} ({out.phase}) has no equilibrium after {out.substeps} "
+                f"sub-steps: {out.reason}; last converged stage "
+                f"{rows[-1]['stage'] if rows else 0} at tau_oct/p = {ratio:.6g}"
+            )
+            if tangent[0] is not None:
+                end_detail += (
+                    f"; smallest stress-strain tangent eigenvalue / elastic = {tangent[0]:.3g}"
+                    f" there, {tangent[1]:.3g} with the statuses one tangent step on"
+                )
             break
         eq = out.equilibrium
         st = eq.contacts
         keep = st.fn > 0
-        table = records.contact_table(out.stage, eq.pairs[keep, 0], eq.pairs[keep, 1], st.force[keep],
-                                      st.normal[keep], st.branch[keep], st.overlap[keep], c["friction_deg"])
-        volume = prob.volume0 if prob.small else prob.volume0 * float(np.prod(1.0 - eq.strain))
-        row, previous = records.stage_row(stage=out.stage, phase=out.phase, targets=out.target, contacts=table,
-                                          strain=eq.strain, volume=volume, previous_sliding=previous, converged=True,
-                                          effort_name="iterations", effort=out.iterations, residual=out.residual,
-                                          wall_s=time.perf_counter() - t0)
-        row.update(substeps=out.substeps, jump_ratio=out.jump_ratio, work=eq.work,
-                   stored_energy=spring_energy(st.fn[keep], np.linalg.norm(st.ft[keep], axis=1), c["kn"], c["kt"]),
-                   dissipation=eq.dissipation)
+        table = records.contact_columns(
+            out.stage,
+            eq.pairs[keep, 0],
+            eq.pairs[keep, 1],
+            st.force[keep],
+            st.normal[keep],
+            st.branch[keep],
+            st.overlap[keep],
+            c["friction_deg"],
+        )
+        volume = (
+            model.volume0 if settings.small else model.volume0 * float(np.prod(1.0 - eq.strain))
+        )
+        row, previous = records.stage_row(
+            stage=out.stage,
+            phase=out.phase,
+            targets=out.target,
+            contacts=table,
+            strain=eq.strain,
+            volume=volume,
+            previous_sliding=previous,
+            converged=True,
+            effort_name="iterations",
+            effort=out.iterations,
+            residual=out.residual,
+            wall_s=time.perf_counter() - t0,
+        )
+        detached_now = [int(i) for i in out.detached]
+        if not detached_spans or detached_spans[-1]["spheres"] != detached_now:
+            detached_spans.append(
+                {"from_stage": out.stage, "to_stage": out.stage, "spheres": detached_now}
+            )
+        detached_spans[-1]["to_stage"] = out.stage
+        row.update(
+            n_detached=len(detached_now),
+            substeps=out.substeps,
+            jump_ratio=out.jump_ratio,
+            work=eq.work,
+            stored_energy=spring_energy(
+                st.fn[keep], np.linalg.norm(st.ft[keep], axis=1), c["kn"], c["kt"]
+            ),
+            dissipation=eq.dissipation,
+        )
         rows.append(row)
         tables.append(table)
         if bar is not None:
@@ -97,20 +232,47 @@ def simulate(scene, *, progress: bool | None = None):
     if end_reason is None:
         end_reason, end_detail = end_of_path(scene, targets, rows[-1]["stage"] if rows else 0)
     stages = pd.DataFrame(rows)
-    contacts = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=records.CONTACT_COLUMNS)
-    meta = base_meta(scene, NAME, version(), scene.data["gem"])
+    if len(stages):  # mixed control: stages are matched by target_ez (as in the DEM runs)
+        by_stage = targets.set_index("stage")
+        stages["control"] = by_stage.loc[stages["stage"], "control"].to_numpy()
+        stages["target_ez"] = by_stage.loc[stages["stage"], "target_ez"].to_numpy(float)
+    contacts = (
+        pd.DataFrame({k: np.concatenate([t[k] for t in tables]) for k in records.CONTACT_COLUMNS})
+        if tables
+        else pd.DataFrame(columns=records.CONTACT_COLUMNS)
+    )
+    settings_meta = dict(scene.data["gem"], linear_solver=ws.linear.kind)
+    meta = base_meta(scene, NAME, version(), settings_meta)
     meta.update(
-        end_reason=end_reason, end_detail=end_detail, exit_status=0, end_time=now_iso(),
-        wall_s=time.perf_counter() - t0, total_iterations=total_iterations,
+        end_reason=end_reason,
+        end_detail=end_detail,
+        end_of_path=end_info,
+        exit_status=0,
+        end_time=now_iso(),
+        wall_s=time.perf_counter() - t0,
+        total_iterations=total_iterations,
         last_converged_stage=int(rows[-1]["stage"]) if rows else 0,
         n_targets=len(targets),
         model={
             "rotational_dofs": models_rotations(scene),
-            "rotational_dofs_note": "dropped when friction or kt is zero: rotations carry no stiffness then",
+            "rotational_dofs_note": "dropped when friction or kt is zero: "
+            "rotations carry no stiffness then",
             "geometry": scene.data["gem"]["geometry"],
             "rattlers": [int(i) for i in packing.rattlers],
-            "rattler_treatment": "held fixed, excluded from the unknowns (they cannot be in equilibrium)",
-            "regularised_linear_solves": prob.regularised_solves if prob else 0,
+            "rattler_treatment": "start detached: held where they are outside the unknowns "
+            "until a contact of theirs carries load (docs/model.md, detachment)",
+            "detached_spheres": [s for s in detached_spans if s["spheres"]],
+            "regularised_linear_solves": ws.linear.regularised,
+        },
+        timing={
+            "evaluate_s": ws.timing.evaluate_s,
+            "assemble_s": ws.timing.assemble_s,
+            "solve_s": ws.linear.solve_s,
+            "factorizations": ws.linear.factorizations,
+            "solves": ws.linear.solves,
+            "iterations": ws.timing.iterations,
+            "stages": len(rows),
+            "patterns_built": ws.patterns_built,
         },
         slip_eps=1e-9,
     )
@@ -119,4 +281,23 @@ def simulate(scene, *, progress: bool | None = None):
 
 def run_to_dir(scene, out_dir: Path, *, progress: bool | None = None) -> Path:
     stages, contacts, meta = simulate(scene, progress=progress)
-    return write_run(out_dir, stages, contacts, meta)
+    # the packing travels with the run (as in the DEM run directories): Run.packing() works
+    # on the directory read back later, whatever became of the scene's file
+    return write_run(out_dir, stages, contacts, meta, files={"packing.csv": scene.packing_path})
+
+
+def measure_floor(scene) -> dict:
+    """The arithmetic floor of one stage of ``scene`` (its first shear stage's target):
+    :func:`gem.solver.floor.measure_floor_arrays` on the scene's packing and settings."""
+    from gem.solver.floor import measure_floor_arrays
+
+    packing = read_packing(scene.packing_path, touch_tol=scene.data["gem"]["touch_tol"])
+    targets = stage_targets(scene)
+    shear = targets[targets["phase"] == "shear"]
+    row = (shear if len(shear) else targets).iloc[0]
+    frozen = np.zeros(packing.n, bool)
+    frozen[packing.rattlers] = True
+    target = [row["target_sx"], row["target_sy"], row["target_sz"]]
+    return measure_floor_arrays(
+        solver_model(scene, packing), solver_settings(scene), frozen, target
+    )

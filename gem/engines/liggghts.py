@@ -1,11 +1,11 @@
-"""LIGGGHTS adapter (docs/engine-contract.md): export a standalone deck, read its raw output.
+"""LIGGGHTS adapter (docs/engines.md): export a standalone deck, read its raw output.
 
 Translation only. The model and the stage protocol live in the deck template
-``templates/liggghts_deck.in`` (SPEC §2: ``hooke/stiffness`` + ``tangential history``
+``templates/liggghts_deck.in`` (docs/model.md §3: ``hooke/stiffness`` + ``tangential history``
 with constant kn/kt from ``fix property/global``, boundary spheres by ``fix move
 variable``, internal spheres ``nve/sphere``, dashpots + ``fix viscous``, the stress servo
 and stage loop in LIGGGHTS' own input language). This module fills the template's
-``@@KEY@@`` fields from a :class:`gem.scene.Scene`, writes the data the deck reads beside
+``@@KEY@@`` fields from a :class:`gem.core.scene.Scene`, writes the data the deck reads beside
 it (``packing.data``, ``targets_s{x,y,z}.txt``; ``stage_table.csv`` and ``export.json``
 for :func:`parse`) and turns the deck's raw outputs (``raw/``) into the neutral
 :class:`gem.engines.dem.RawRun` tables.
@@ -28,6 +28,7 @@ Conventions translated here (and tested in tests/test_liggghts.py):
   forces re-evaluated) so the recorded contact forces are the springs alone, sliding
   contacts exactly at the cap.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -45,30 +46,71 @@ import numpy as np
 import pandas as pd
 
 import gem
+from gem.engines import dem
 
 NAME = "liggghts"
 BINARY = os.environ.get("GEMWB_LIGGGHTS", "liggghts")
 DECK_NAME = "in.gem"
 DATA_NAME = "packing.data"
 TABLE_NAME = "stage_table.csv"
-TARGET_FILES = ("targets_sx.txt", "targets_sy.txt", "targets_sz.txt")
+TARGET_FILES = (
+    "targets_sx.txt",
+    "targets_sy.txt",
+    "targets_sz.txt",
+    "targets_mixed.txt",
+    "targets_ez.txt",
+)
 RAW_DIR = "raw"
-LOG_NAME = "log.liggghts"   # only when run by hand; the harness keeps the screen output
+LOG_NAME = "log.liggghts"  # only when run by hand; the harness keeps the screen output
 TEMPLATE = Path(__file__).with_name("templates") / "liggghts_deck.in"
 
 # compute pair/gran/local "pos id force force_normal force_tangential history delta":
 # fixed column order (count from the manual and compute_pair_gran_local.cpp; tested).
-LOCAL_COLUMNS = ["x1", "y1", "z1", "x2", "y2", "z2", "id1", "id2", "periodic",
-                 "fx", "fy", "fz", "fnx", "fny", "fnz", "ftx", "fty", "ftz",
-                 "shx", "shy", "shz", "delta"]
+LOCAL_COLUMNS = [
+    "x1",
+    "y1",
+    "z1",
+    "x2",
+    "y2",
+    "z2",
+    "id1",
+    "id2",
+    "periodic",
+    "fx",
+    "fy",
+    "fz",
+    "fnx",
+    "fny",
+    "fnz",
+    "ftx",
+    "fty",
+    "ftz",
+    "shx",
+    "shy",
+    "shz",
+    "delta",
+]
 
-STAGE_COLUMNS = ["stage", "phase", "target_sx", "target_sy", "target_sz", "ex", "ey", "ez",
-                 "sx", "sy", "sz", "steps", "unbalanced", "converged", "wall_s"]
-CONTACT_COLUMNS = ["stage", "id1", "id2", "fx", "fy", "fz", "nx", "ny", "nz", "fn", "ft", "overlap"]
 POSITION_COLUMNS = ["stage", "id", "x", "y", "z"]
-RAW_STAGE_COLUMNS = ["stage", "target_sx", "target_sy", "target_sz", "ex", "ey", "ez",
-                     "sx", "sy", "sz", "steps", "unbalanced", "dashpot_ratio", "converged", "step",
-                     "unbalanced_at_rest"]
+RAW_STAGE_COLUMNS = [
+    "stage",
+    "target_sx",
+    "target_sy",
+    "target_sz",
+    "ex",
+    "ey",
+    "ez",
+    "sx",
+    "sy",
+    "sz",
+    "steps",
+    "unbalanced",
+    "dashpot_ratio",
+    "converged",
+    "step",
+    "unbalanced_at_rest",
+]
+
 
 def available() -> bool:
     return shutil.which(BINARY) is not None
@@ -77,11 +119,17 @@ def available() -> bool:
 @functools.lru_cache(maxsize=1)
 def version() -> str:
     """LIGGGHTS' version from its banner, e.g. ``3.8.0`` (run in a temp dir: no stray log)."""
-    from gem.errors import EngineError
+    from gem.core.errors import EngineError
 
     with tempfile.TemporaryDirectory() as tmp:
-        out = subprocess.run([BINARY, "-log", "none", "-h"], capture_output=True, text=True, timeout=60,
-                             stdin=subprocess.DEVNULL, cwd=tmp)
+        out = subprocess.run(
+            [BINARY, "-log", "none", "-h"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            stdin=subprocess.DEVNULL,
+            cwd=tmp,
+        )
     text = out.stdout + out.stderr
     m = re.search(r"Version\s+LIGGGHTS-\w+\s+([0-9][\w.]*)", text)
     if not m:
@@ -105,10 +153,22 @@ def command(script: Path) -> list[str]:
 
 
 def manual_command(script: Path) -> list[str]:
-    return [BINARY, "-in", Path(script).name, "-echo", "none", "-nocite", "-log", LOG_NAME, "-screen", "none"]
+    return [
+        BINARY,
+        "-in",
+        Path(script).name,
+        "-echo",
+        "none",
+        "-nocite",
+        "-log",
+        LOG_NAME,
+        "-screen",
+        "none",
+    ]
 
 
 # --------------------------------------------------------------------------- export
+
 
 def settings_of(scene) -> dict:
     """The scene's [liggghts] table (gem/scene.py declares every key and its default)."""
@@ -123,67 +183,59 @@ def _g(v) -> str:
     return repr(v)
 
 
-def derived_numbers(packing, contact: dict, settings: dict, p0: float) -> dict:
+def derived_numbers(
+    packing, contact: dict, settings: dict, p0: float, rotation: str = "fixed"
+) -> dict:
     """Everything the deck needs that follows from scene + settings (documented in its header)."""
-    from gem.measures import hull_volume
-    from gem.loadpath import boundary_centre
-    from gem.packing import contact_pairs
+    from gem.core.measures import hull_volume
+    from gem.core.loadpath import boundary_centre
+    from gem.core.packing import contact_pairs
+
+    from gem.engines.dem import derived_settings
 
     pos, rad, bnd = packing.pos, packing.radius, packing.boundary
     kn, kt = float(contact["kn"]), float(contact["kt"])
-    rho = float(settings["density"])
-    vol = 4.0 / 3.0 * math.pi * rad ** 3
-    if settings["density_scaling"]:
-        # every sphere gets the mass of the mean sphere volume: one critical step for all,
-        # and a single effective mass for every contact dashpot
-        m_ref = rho * float(vol.mean())
-        density = m_ref / vol
-    else:
-        density = np.full(len(rad), rho)
-    mass = density * vol
-    m_min = float(mass.min())
-    meff_ref = 0.5 * m_min          # effective mass of the lightest pair
-    # critical step of the stiffest contact spring on the lightest sphere; dt is
-    # timestep_factor of it (the factor covers many contacts per sphere, rotations with
-    # I = 0.4 m r^2, and the dashpots)
-    dt_crit = math.sqrt(m_min / max(kn, kt))
-    dt = float(settings["timestep_factor"]) * dt_crit
+    # masses, dt and the servo modulus mean the same in every DEM engine (gem.engines.dem)
+    shared = derived_settings(packing, contact, settings, rotation)
+    mass = shared["mass"]
+    density = mass / (4.0 / 3.0 * math.pi * rad**3)
+    m_min = shared["mass_min"]
+    meff_ref = 0.5 * m_min  # effective mass of the lightest pair
+    dt_crit, dt = shared["dt_crit"], shared["dt"]
     zeta_n = float(settings["damping"])
     zeta_t = float(settings["tangential_damping"])
-    gamman = 2.0 * zeta_n * math.sqrt(kn / meff_ref)       # 1/s, LIGGGHTS multiplies by meff
+    gamman = 2.0 * zeta_n * math.sqrt(kn / meff_ref)  # 1/s, LIGGGHTS multiplies by meff
     gammat = 2.0 * zeta_t * math.sqrt(kt / meff_ref) if kt > 0 else 0.0
     m_mean = float(mass.mean())
-    gamma_visc = float(settings["viscous_damping"]) * 2.0 * math.sqrt(kn * m_mean)   # force/velocity
+    gamma_visc = float(settings["viscous_damping"]) * 2.0 * math.sqrt(kn * m_mean)  # force/velocity
     # largest dashpot coefficient a sphere sees: normal dashpot at a relative speed of
     # twice the sphere speed (heaviest pair), plus the viscous drag
     meff_max = 0.5 * float(mass.max())
     dashpot_coef = 2.0 * max(gamman, gammat) * meff_max + gamma_visc
     centre = boundary_centre(packing)
     v0 = hull_volume(pos[bnd])
-    # servo modulus: largest eigenvalue of the affine stiffness d sigma_i / d eps_j =
-    # (kn / V0) sum_c |l|^2 n_i^2 n_j^2 over the touching pairs of the start state
     pairs, _ = contact_pairs(pos, rad, 1e-9)
-    if len(pairs):
-        l = pos[pairs[:, 1]] - pos[pairs[:, 0]]
-        ll = np.einsum("ci,ci->c", l, l)
-        n2 = l ** 2 / ll[:, None]
-        dmat = kn / v0 * np.einsum("c,ci,cj->ij", ll, n2, n2)
-        modulus = float(np.linalg.eigvalsh(dmat).max())
-        modulus_source = f"affine, {len(pairs)} touching pairs"
-    else:
-        modulus = kn / (2.0 * float(rad.mean()))
-        modulus_source = "kn / mean diameter (no touching pairs)"
+    modulus, modulus_source = shared["servo_modulus"], shared["servo_modulus_source"]
     d_mean = 2.0 * float(rad.mean())
     return {
-        "centre": [float(v) for v in centre], "v0": float(v0),
-        "density": density, "mass_min": m_min, "mass_max": float(mass.max()),
-        "dt_crit": dt_crit, "dt": dt,
-        "dt_formula": "dt = timestep_factor * sqrt(m_min / max(kn, kt))",
-        "gamman": gamman, "gammat": gammat, "gamma_viscous": gamma_visc,
+        "centre": [float(v) for v in centre],
+        "v0": float(v0),
+        "density": density,
+        "mass_min": m_min,
+        "mass_max": float(mass.max()),
+        "dt_crit": dt_crit,
+        "dt": dt,
+        "dt_formula": shared["dt_formula"],
+        "omega_max": shared["omega_max"],
+        "dt_capped": shared["dt_capped"],
+        "gamman": gamman,
+        "gammat": gammat,
+        "gamma_viscous": gamma_visc,
         "dashpot_coef": dashpot_coef,
-        "servo_modulus": modulus, "servo_modulus_source": modulus_source,
+        "servo_modulus": modulus,
+        "servo_modulus_source": modulus_source,
         "skin": float(settings["skin"]) * float(rad.min()),
-        "force_floor": 1e-9 * p0 * d_mean ** 2,
+        "force_floor": 1e-9 * p0 * d_mean**2,
         "n_touching": int(len(pairs)),
     }
 
@@ -193,9 +245,10 @@ def _data_file(packing, density) -> str:
     lo = pos.min(axis=0) - rad.max()
     hi = pos.max(axis=0) + rad.max()
     pad = 0.5 * (hi - lo)
-    lo, hi = lo - pad, hi + pad   # boundary m m m grows the box anyway
+    lo, hi = lo - pad, hi + pad  # boundary m m m grows the box anyway
     lines = [
-        "LIGGGHTS data file written by gem-workbench: atom id = packing id + 1, type 1 boundary, 2 internal",
+        "LIGGGHTS data file written by gem-workbench: atom id = packing id + 1, "
+        "type 1 boundary, 2 internal",
         "",
         f"{packing.n} atoms",
         "2 atom types",
@@ -210,7 +263,10 @@ def _data_file(packing, density) -> str:
     # atom_style granular: atom-ID atom-type diameter density x y z
     for i in range(packing.n):
         t = 1 if bnd[i] else 2
-        lines.append(f"{i + 1} {t} {_g(2 * rad[i])} {_g(density[i])} {_g(pos[i, 0])} {_g(pos[i, 1])} {_g(pos[i, 2])}")
+        lines.append(
+            f"{i + 1} {t} {_g(2 * rad[i])} {_g(density[i])} "
+            f"{_g(pos[i, 0])} {_g(pos[i, 1])} {_g(pos[i, 2])}"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -230,32 +286,41 @@ def export(scene, out_dir: Path, *, strain_stages=None, strain_step: float = 2e-
     drive to, in steps of at most ``strain_step`` per check, instead of the scene's
     stress stages.
     """
-    from gem.loadpath import stage_targets
-    from gem.packing import read_packing
+    from gem.core.loadpath import stage_targets
+    from gem.core.packing import read_packing
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / RAW_DIR).mkdir(exist_ok=True)
-    for old in (out_dir / RAW_DIR).iterdir():   # the deck appends: start clean
+    for old in (out_dir / RAW_DIR).iterdir():  # the deck appends: start clean
         if old.is_file():
             old.unlink()
     packing = read_packing(scene.packing_path)
     settings = settings_of(scene)
     if not settings["max_strain"] < 1.0:
-        from gem.errors import BadInput
+        from gem.core.errors import BadInput
 
-        raise BadInput("must be < 1 (a boundary strain of 1 collapses the cell; the deck's volume would vanish)",
-                       file=scene.source, key=f"{NAME}.max_strain", value=settings["max_strain"])
+        raise BadInput(
+            "must be < 1 (a boundary strain of 1 collapses the cell; "
+            "the deck's volume would vanish)",
+            file=scene.source,
+            key=f"{NAME}.max_strain",
+            value=settings["max_strain"],
+        )
     contact = scene.data["contact"]
     load = scene.data["loading"]
     p0 = float(load["p0"])
-    d = derived_numbers(packing, contact, settings, p0)
+    d = derived_numbers(packing, contact, settings, p0, scene.data["boundary"]["rotation"])
 
     if strain_stages is None:
         targets = stage_targets(scene)
         control, control_flag = "stress", 0
         n_shear = int((targets["phase"] == "shear").sum())
-        complete = "max_stages" if load["path"] != "isotropic" and n_shear >= load["max_stages"] else "path_complete"
+        complete = (
+            "max_stages"
+            if load["path"] != "isotropic" and n_shear >= load["max_stages"]
+            else "path_complete"
+        )
         stol_abs = float(settings["stress_tol"]) * p0
     else:
         rows = [tuple(float(v) for v in r) for r in strain_stages]
@@ -270,35 +335,60 @@ def export(scene, out_dir: Path, *, strain_stages=None, strain_step: float = 2e-
 
     # the stage table: the three target columns the deck reads line by line, plus the
     # full table (with phases) that parse() joins back
-    for col, fname in zip(("target_sx", "target_sy", "target_sz"), TARGET_FILES):
+    if "control" not in targets:
+        targets["control"] = "stress"
+        targets["target_ez"] = 0.0
+    columns = pd.DataFrame(
+        {
+            "target_sx": targets["target_sx"],
+            "target_sy": targets["target_sy"],
+            "target_sz": targets["target_sz"],
+            "mixed": (targets["control"] == "mixed").astype(int),
+            "target_ez": targets["target_ez"],
+        }
+    )
+    for col, fname in zip(columns.columns, TARGET_FILES):
         with open(out_dir / fname, "w") as fh:
             fh.write(f"# {col} per stage ({control} control), one value per line, stage 1 first\n")
-            for row in targets.itertuples(index=False):
-                fh.write(f"{_g(getattr(row, col))}  # stage {int(row.stage)} {row.phase}\n")
+            for row, value in zip(targets.itertuples(index=False), columns[col]):
+                text = str(int(value)) if col == "mixed" else _g(value)
+                fh.write(f"{text}  # stage {int(row.stage)} {row.phase}\n")
     targets.to_csv(out_dir / TABLE_NAME, index=False, float_format="%.17g")
     (out_dir / DATA_NAME).write_text(_data_file(packing, d["density"]))
 
     mu = math.tan(math.radians(float(contact["friction_deg"])))
     free_rot = scene.data["boundary"]["rotation"] == "free"
     settings_block = "\n".join(f"#   {k} = {json.dumps(v)}" for k, v in settings.items())
-    derived_block = "\n".join([
-        f"#   centre c = {d['centre']} (centroid of the boundary reference positions)",
-        f"#   V0 = {d['v0']!r} (convex hull of the boundary reference centres; V = V0 (1-ex)(1-ey)(1-ez))",
-        f"#   masses {d['mass_min']!r} .. {d['mass_max']!r} "
-        f"({'density scaled: every sphere has the mean sphere mass' if settings['density_scaling'] else 'uniform density'})",
-        f"#   dt_crit = sqrt(m_min / max(kn, kt)) = {d['dt_crit']!r};  dt = timestep_factor * dt_crit = {d['dt']!r}",
-        f"#   gamman = 2 damping sqrt(kn / meff) = {d['gamman']!r} 1/s, gammat = 2 tangential_damping sqrt(kt / meff) = {d['gammat']!r} 1/s"
-        f"  (meff = m_min / 2)",
-        f"#   fix viscous gamma = viscous_damping * 2 sqrt(kn m_mean) = {d['gamma_viscous']!r}",
-        f"#   dashpot coefficient for the settling test = {d['dashpot_coef']!r}",
-        f"#   servo modulus M = {d['servo_modulus']!r} ({d['servo_modulus_source']}: largest eigenvalue of"
-        f" (kn/V0) sum |l|^2 n_i^2 n_j^2);",
-        f"#     servo per check: e_i += servo_gain (T_i - sigma_i) / M",
-        f"#   stress tolerance = stress_tol * p0 = {stol_abs!r}",
-        f"#   neighbour skin = skin * r_min = {d['skin']!r}",
-        f"#   friction coefficient tan({float(contact['friction_deg'])!r} deg) = {mu!r}",
-    ])
-    header_scene = f"{scene.name}" + (f"  (overrides: {' '.join(scene.overrides)})" if scene.overrides else "")
+    density_note = (
+        "density scaled: every sphere has the mean sphere mass"
+        if settings["density_scaling"]
+        else "uniform density"
+    )
+    derived_block = "\n".join(
+        [
+            f"#   centre c = {d['centre']} (centroid of the boundary reference positions)",
+            f"#   V0 = {d['v0']!r} (convex hull of the boundary reference centres; "
+            "V = V0 (1-ex)(1-ey)(1-ez))",
+            f"#   masses {d['mass_min']!r} .. {d['mass_max']!r} ({density_note})",
+            f"#   dt_crit = sqrt(2 m_min / max(kn, 3.5 kt)) = {d['dt_crit']!r};"
+            f"  dt = min(timestep_factor * dt_crit, 0.4 * 2 / omega_max) = {d['dt']!r}"
+            f"  (omega_max = {d['omega_max']!r} of the contact network)",
+            f"#   gamman = 2 damping sqrt(kn / meff) = {d['gamman']!r} 1/s, "
+            f"gammat = 2 tangential_damping sqrt(kt / meff) = {d['gammat']!r} 1/s"
+            f"  (meff = m_min / 2)",
+            f"#   fix viscous gamma = viscous_damping * 2 sqrt(kn m_mean) = {d['gamma_viscous']!r}",
+            f"#   dashpot coefficient for the settling test = {d['dashpot_coef']!r}",
+            f"#   servo modulus M = {d['servo_modulus']!r} ({d['servo_modulus_source']}:"
+            " (1/V0) sum |l|^2 ((kn - kt) n_i^2 n_j^2 + kt delta_ij n_i^2));",
+            "#     servo per check: e_i += servo_gain (T_i - sigma_i) / M",
+            f"#   stress tolerance = stress_tol * p0 = {stol_abs!r}",
+            f"#   neighbour skin = skin * r_min = {d['skin']!r}",
+            f"#   friction coefficient tan({float(contact['friction_deg'])!r} deg) = {mu!r}",
+        ]
+    )
+    header_scene = f"{scene.name}" + (
+        f"  (overrides: {' '.join(scene.overrides)})" if scene.overrides else ""
+    )
     values = {
         "VERSION": gem.__version__,
         "SCENE": header_scene,
@@ -310,7 +400,8 @@ def export(scene, out_dir: Path, *, strain_stages=None, strain_step: float = 2e-
         "CONTROL": control + (" servo" if control == "stress" else " ramp"),
         "N_STAGES": len(targets),
         "DECK_NAME": DECK_NAME,
-        "SETTINGS_BLOCK": settings_block + f"\n#   written {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}",
+        "SETTINGS_BLOCK": settings_block
+        + f"\n#   written {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}",
         "DERIVED_BLOCK": derived_block,
         "SKIN": _g(d["skin"]),
         "KN": _g(contact["kn"]),
@@ -319,7 +410,9 @@ def export(scene, out_dir: Path, *, strain_stages=None, strain_step: float = 2e-
         "GAMMAT": _g(d["gammat"]),
         "COF": _g(mu),
         "DT": _g(d["dt"]),
-        "CX": _g(d["centre"][0]), "CY": _g(d["centre"][1]), "CZ": _g(d["centre"][2]),
+        "CX": _g(d["centre"][0]),
+        "CY": _g(d["centre"][1]),
+        "CZ": _g(d["centre"][2]),
         "V0": _g(d["v0"]),
         "P0": _g(p0),
         "STRESS_TOL_ABS": _g(stol_abs),
@@ -335,31 +428,52 @@ def export(scene, out_dir: Path, *, strain_stages=None, strain_step: float = 2e-
         "FORCE_FLOOR": _g(d["force_floor"]),
         "LOCAL_FORMAT": " ".join(["%.17g"] * len(LOCAL_COLUMNS)),
         "COMPLETE_REASON": complete,
-        "VISCOUS_FIX": (f"fix             visc internal viscous {_g(d['gamma_viscous'])}"
-                        if d["gamma_viscous"] > 0 else "# (no fix viscous: viscous_damping = 0)"),
+        "VISCOUS_FIX": (
+            f"fix             visc internal viscous {_g(d['gamma_viscous'])}"
+            if d["gamma_viscous"] > 0
+            else "# (no fix viscous: viscous_damping = 0)"
+        ),
         "BOUNDARY_ROTATION_FIXES": (
-            "fix             brot boundary nve/sphere   # boundary.rotation = free: spins integrated,"
-            " positions overridden by fix move" if free_rot else
-            "# boundary.rotation = fixed: boundary spheres are not integrated, their spin stays 0"),
+            "fix             brot boundary nve/sphere   # boundary.rotation = free: "
+            "spins integrated, positions overridden by fix move"
+            if free_rot
+            else (
+                "# boundary.rotation = fixed: boundary spheres are not integrated, "
+                "their spin stays 0"
+            )
+        ),
         "BOUNDARY_SETFORCE_FIX": (
-            "fix             bzero boundary setforce 0.0 0.0 0.0   # keeps nve/sphere from adding to the prescribed"
-            " boundary velocity (torques are kept)" if free_rot else "# (no setforce: boundary.rotation = fixed)"),
+            "fix             bzero boundary setforce 0.0 0.0 0.0   # keeps nve/sphere from adding "
+            "to the prescribed boundary velocity (torques are kept)"
+            if free_rot
+            else "# (no setforce: boundary.rotation = fixed)"
+        ),
     }
     text = _fill(TEMPLATE.read_text(), values)
     deck = out_dir / DECK_NAME
     deck.write_text(text)
-    (out_dir / "export.json").write_text(json.dumps({
-        "engine": NAME, "workbench_version": gem.__version__, "scene": scene.name, "control": control,
-        "settings": settings,
-        "derived": {k: v for k, v in d.items() if k != "density"},
-        "density_min_max": [float(np.min(d["density"])), float(np.max(d["density"]))],
-        "friction_coefficient": mu,
-        "kn": float(contact["kn"]),
-    }, indent=2) + "\n")
+    (out_dir / "export.json").write_text(
+        json.dumps(
+            {
+                "engine": NAME,
+                "workbench_version": gem.__version__,
+                "scene": scene.name,
+                "control": control,
+                "settings": settings,
+                "derived": {k: v for k, v in d.items() if k != "density"},
+                "density_min_max": [float(np.min(d["density"])), float(np.max(d["density"]))],
+                "friction_coefficient": mu,
+                "kn": float(contact["kn"]),
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     return deck
 
 
 # --------------------------------------------------------------------------- parse
+
 
 def _blocks(path: Path):
     """LAMMPS dump blocks: yields (timestep, header columns, ndarray rows).
@@ -385,20 +499,22 @@ def _blocks(path: Path):
             j += 1
         cols = lines[j].split()[2:]
         heads.append((step, cols, count))
-        body.extend(lines[j + 1:j + 1 + count])
+        body.extend(lines[j + 1 : j + 1 + count])
         i = j + 1 + count
     if not heads:
         return
     ncol = len(heads[0][1])
     if body:
-        arr = pd.read_csv(io.StringIO("\n".join(body)), sep=r"\s+", header=None, dtype=float).to_numpy()
+        arr = pd.read_csv(
+            io.StringIO("\n".join(body)), sep=r"\s+", header=None, dtype=float
+        ).to_numpy()
     else:
         arr = np.zeros((0, ncol))
     if arr.shape[1] != ncol or any(len(h[1]) != ncol for h in heads):
         raise ValueError(f"{path.name}: inconsistent number of columns")
     start = 0
     for step, cols, count in heads:
-        yield step, cols, arr[start:start + count]
+        yield step, cols, arr[start : start + count]
         start += count
 
 
@@ -412,7 +528,7 @@ def contacts_from_local(arr: np.ndarray, stage=None) -> pd.DataFrame:
     id1 = np.rint(a[:, 6]).astype(int) - 1
     id2 = np.rint(a[:, 7]).astype(int) - 1
     f_on_1 = a[:, 9:12]
-    f = -f_on_1                      # by id1 on id2
+    f = -f_on_1  # by id1 on id2
     swap = id1 > id2
     id1s = np.where(swap, id2, id1)
     id2s = np.where(swap, id1, id2)
@@ -424,8 +540,19 @@ def contacts_from_local(arr: np.ndarray, stage=None) -> pd.DataFrame:
     n = l / np.where(dist > 0, dist, 1.0)[:, None]
     fn = np.einsum("ci,ci->c", f, n)
     ft = np.linalg.norm(f - fn[:, None] * n, axis=1)
-    cols = {"id1": id1s, "id2": id2s, "fx": f[:, 0], "fy": f[:, 1], "fz": f[:, 2],
-            "nx": n[:, 0], "ny": n[:, 1], "nz": n[:, 2], "fn": fn, "ft": ft, "overlap": a[:, 21]}
+    cols = {
+        "id1": id1s,
+        "id2": id2s,
+        "fx": f[:, 0],
+        "fy": f[:, 1],
+        "fz": f[:, 2],
+        "nx": n[:, 0],
+        "ny": n[:, 1],
+        "nz": n[:, 2],
+        "fn": fn,
+        "ft": ft,
+        "overlap": a[:, 21],
+    }
     keys = ["id1", "id2"]
     if stage is not None:
         cols = {"stage": np.asarray(stage, int), **cols}
@@ -456,7 +583,11 @@ def _stage_wall_times(log_text: str) -> tuple[dict, dict]:
                 pass
         elif line.startswith("GEMSTAGE_DONE "):
             marks[int(line.split()[1])] = loop
-        m = _STAMP.search(line) if ("finish time" in line or line.startswith("Setting up run")) else None
+        m = (
+            _STAMP.search(line)
+            if ("finish time" in line or line.startswith("Setting up run"))
+            else None
+        )
         if m:
             stamps.append(m.group(1))
     span = 0.0
@@ -477,7 +608,7 @@ def _stage_wall_times(log_text: str) -> tuple[dict, dict]:
 def parse(work_dir: Path):
     """``raw/`` + ``end_reason.txt`` + the log -> :class:`gem.engines.dem.RawRun`."""
     from gem.engines.dem import RawRun, LOG_NAME as HARNESS_LOG
-    from gem.errors import EngineError
+    from gem.core.errors import EngineError
 
     work = Path(work_dir)
     raw = work / RAW_DIR
@@ -491,12 +622,16 @@ def parse(work_dir: Path):
         raise EngineError(f"LIGGGHTS reported: {line}", "\n".join(log_text.splitlines()[-30:]))
     end_path = raw / "end_reason.txt"
     if not end_path.is_file():
-        raise EngineError(f"LIGGGHTS wrote no {RAW_DIR}/end_reason.txt (the deck did not start its stage loop)")
+        raise EngineError(
+            f"LIGGGHTS wrote no {RAW_DIR}/end_reason.txt (the deck did not start its stage loop)"
+        )
     end_text = end_path.read_text().strip()
     reason, _, detail = end_text.partition(" ")
     if reason == "running":
-        raise EngineError("the LIGGGHTS deck stopped inside its stage loop (end_reason.txt still says 'running')",
-                          "\n".join(log_text.splitlines()[-30:]))
+        raise EngineError(
+            "the LIGGGHTS deck stopped inside its stage loop (end_reason.txt still says 'running')",
+            "\n".join(log_text.splitlines()[-30:]),
+        )
     table = pd.read_csv(work / TABLE_NAME)
     rs = pd.read_csv(raw / "stages_raw.txt", sep=r"\s+")
     missing = [c for c in RAW_STAGE_COLUMNS if c not in rs.columns]
@@ -508,12 +643,16 @@ def parse(work_dir: Path):
     loop, timing = _stage_wall_times(log_text)
     stages = rs.copy()
     stages["phase"] = [phase.get(int(k), "?") for k in stages["stage"]]
-    stages["wall_s"] = [loop.get(int(k), loop["end"]) if c == 1 else loop["end"]
-                        for k, c in zip(stages["stage"], stages["converged"])]
+    stages["wall_s"] = [
+        loop.get(int(k), loop["end"]) if c == 1 else loop["end"]
+        for k, c in zip(stages["stage"], stages["converged"])
+    ]
     if len(stages) and (stages["converged"].iloc[:-1] == 0).any():
         raise EngineError("LIGGGHTS output: a non-converged stage before the last row")
 
-    step_to_stage = {int(s): int(k) for s, k, c in zip(rs["step"], rs["stage"], rs["converged"]) if c == 1}
+    step_to_stage = {
+        int(s): int(k) for s, k, c in zip(rs["step"], rs["stage"], rs["converged"]) if c == 1
+    }
     carr, cst, parr, pst = [], [], [], []
     for step, cols, arr in _blocks(raw / "contacts.dump"):
         if len(cols) != len(LOCAL_COLUMNS):
@@ -530,32 +669,53 @@ def parse(work_dir: Path):
     if carr:
         contacts = contacts_from_local(np.concatenate(carr), stage=np.concatenate(cst))
     else:
-        contacts = pd.DataFrame(columns=CONTACT_COLUMNS)
+        contacts = pd.DataFrame(columns=dem.RAW_CONTACT_TABLE)
     if parr:
         p = np.concatenate(parr)
-        positions = pd.DataFrame({"stage": np.concatenate(pst), "id": np.rint(p[:, 0]).astype(int) - 1,
-                                  "x": p[:, 1], "y": p[:, 2], "z": p[:, 3]})
+        positions = pd.DataFrame(
+            {
+                "stage": np.concatenate(pst),
+                "id": np.rint(p[:, 0]).astype(int) - 1,
+                "x": p[:, 1],
+                "y": p[:, 2],
+                "z": p[:, 3],
+            }
+        )
         positions = positions.sort_values(["stage", "id"], kind="stable").reset_index(drop=True)
     else:
         positions = pd.DataFrame(columns=POSITION_COLUMNS)
     recorded = set(step_to_stage.values())
-    if set(contacts["stage"].unique()) - recorded or len(set(positions["stage"].unique())) != len(recorded):
+    if set(contacts["stage"].unique()) - recorded or len(set(positions["stage"].unique())) != len(
+        recorded
+    ):
         raise EngineError("LIGGGHTS output: dumps and stage table disagree")
 
-    for name, df in (("stages", stages[STAGE_COLUMNS[5:]]), ("contacts", contacts[CONTACT_COLUMNS[3:]]),
-                     ("positions", positions[POSITION_COLUMNS[2:]])):
+    for name, df in (
+        ("stages", stages[dem.RAW_STAGE_TABLE[5:]]),
+        ("contacts", contacts[dem.RAW_CONTACT_TABLE[3:]]),
+        ("positions", positions[POSITION_COLUMNS[2:]]),
+    ):
         vals = df.to_numpy(dtype=float) if len(df) else np.zeros((0, 1))
         if not np.isfinite(vals).all():
-            raise EngineError(f"LIGGGHTS wrote non-finite numbers into its {name} output "
-                              "(the dynamics blew up: reduce timestep_factor or the damping)",
-                              "\n".join(log_text.splitlines()[-30:]))
+            raise EngineError(
+                f"LIGGGHTS wrote non-finite numbers into its {name} output "
+                "(the dynamics blew up: reduce timestep_factor or the damping)",
+                "\n".join(log_text.splitlines()[-30:]),
+            )
     extra = {"liggghts": _diagnostics(work, stages, contacts, rs)}
     extra["liggghts"].update(timing)
-    extra["liggghts"]["wall_s_note"] = ("stages wall_s: cumulative LIGGGHTS loop time scaled to the wall-clock span"
-                                        " of its log (1 s stamps)")
-    return RawRun(stages=stages[STAGE_COLUMNS].reset_index(drop=True), contacts=contacts[CONTACT_COLUMNS],
-                  positions=positions[POSITION_COLUMNS].reset_index(drop=True),
-                  end_reason=reason, end_detail=detail, extra_meta=extra)
+    extra["liggghts"]["wall_s_note"] = (
+        "stages wall_s: cumulative LIGGGHTS loop time scaled to the wall-clock span"
+        " of its log (1 s stamps)"
+    )
+    return RawRun(
+        stages=stages[dem.RAW_STAGE_TABLE].reset_index(drop=True),
+        contacts=contacts[dem.RAW_CONTACT_TABLE],
+        positions=positions[POSITION_COLUMNS].reset_index(drop=True),
+        end_reason=reason,
+        end_detail=detail,
+        extra_meta=extra,
+    )
 
 
 def _diagnostics(work: Path, stages, contacts, rs) -> dict:
@@ -576,10 +736,14 @@ def _diagnostics(work: Path, stages, contacts, rs) -> dict:
     info["dashpot_ratio_max"] = float(conv["dashpot_ratio"].max()) if len(conv) else 0.0
     # after the quench: unbalanced-force ratio of the springs alone
     info["unbalanced_at_rest_max"] = float(conv["unbalanced_at_rest"].max()) if len(conv) else 0.0
-    info["contact_detection"] = ("pairs within r1 + r2 + skin are neighbours; a pair is a contact while"
-                                 " r1 + r2 - |x2 - x1| > 0 (exactly touching start pairs engage at the first"
-                                 " overlap)")
-    info["units"] = "LIGGGHTS 'si' units are used as a consistent unit system; numbers are the scene's"
+    info["contact_detection"] = (
+        "pairs within r1 + r2 + skin are neighbours; a pair is a contact while"
+        " r1 + r2 - |x2 - x1| > 0 (exactly touching start pairs engage at the first"
+        " overlap)"
+    )
+    info["units"] = (
+        "LIGGGHTS 'si' units are used as a consistent unit system; numbers are the scene's"
+    )
     if kn and len(contacts):
         spring = kn * contacts["overlap"].to_numpy()
         fn = contacts["fn"].to_numpy()

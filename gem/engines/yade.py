@@ -1,9 +1,9 @@
-"""YADE adapter (docs/engine-contract.md): export a standalone script, read its raw output.
+"""YADE adapter (docs/engines.md): export a standalone script, read its raw output.
 
 Physics-free translation only. The model and the stage protocol live in the script
-template ``templates/yade_script.py`` (SPEC §2: constant kn/kt via one material per
+template ``templates/yade_script.py`` (docs/model.md §3: constant kn/kt via one material per
 sphere, CundallStrack, blocked boundary spheres driven drift-free, damped dynamics,
-stress servo); this module fills its CONFIG block from a :class:`gem.scene.Scene`,
+stress servo); this module fills its CONFIG block from a :class:`gem.core.scene.Scene`,
 writes the packing and the stage targets beside it, and turns ``raw/*.csv`` +
 ``raw/end.json`` into the neutral :class:`gem.engines.dem.RawRun` tables.
 
@@ -11,6 +11,7 @@ writes the packing and the stage targets beside it, and turns ``raw/*.csv`` +
 XML-RPC server (first free port from 21000); both pick the next port when one is taken
 (bind-and-retry), so parallel runs do not collide (see tests/test_yade.py).
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -25,6 +26,7 @@ from pathlib import Path
 import pandas as pd
 
 import gem
+from gem.engines import dem
 
 NAME = "yade"
 BINARY = os.environ.get("GEMWB_YADE", "yade")
@@ -34,10 +36,8 @@ TARGETS_NAME = "targets.csv"
 RAW_DIR = "raw"
 TEMPLATE = Path(__file__).with_name("templates") / "yade_script.py"
 
-STAGE_COLUMNS = ["stage", "phase", "target_sx", "target_sy", "target_sz", "ex", "ey", "ez",
-                 "sx", "sy", "sz", "steps", "unbalanced", "converged", "wall_s"]
-CONTACT_COLUMNS = ["stage", "id1", "id2", "fx", "fy", "fz", "nx", "ny", "nz", "fn", "ft", "overlap"]
 POSITION_COLUMNS = ["stage", "id", "x", "y", "z"]
+
 
 def available() -> bool:
     return shutil.which(BINARY) is not None
@@ -46,18 +46,23 @@ def available() -> bool:
 @functools.lru_cache(maxsize=1)
 def version() -> str:
     """YADE's own version string, from ``yade --version`` (e.g. ``2023.02a``)."""
-    out = subprocess.run([BINARY, "--version"], capture_output=True, text=True, timeout=60,
-                         stdin=subprocess.DEVNULL)
+    out = subprocess.run(
+        [BINARY, "--version"], capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL
+    )
     m = re.search(r"Yade version:\s*(\S+)", out.stdout + out.stderr)
     if not m:
-        from gem.errors import EngineError
+        from gem.core.errors import EngineError
 
-        raise EngineError(f"could not read the version from `{BINARY} --version`", (out.stdout + out.stderr)[-2000:])
+        raise EngineError(
+            f"could not read the version from `{BINARY} --version`",
+            (out.stdout + out.stderr)[-2000:],
+        )
     return m.group(1)
 
 
 def command(script: Path) -> list[str]:
-    """argv to run the exported script (cwd = script.parent): headless, exit at the end, 1 thread."""
+    """argv to run the exported script (cwd = script.parent): headless, exit at the end,
+    1 thread."""
     return [BINARY, "-j1", "-n", "-x", str(Path(script).resolve())]
 
 
@@ -75,8 +80,9 @@ def _literal(value) -> str:
     return repr(value)
 
 
-def _config_block(scene, *, settings, centre, v0, drive, end_of_table, ramp_checks) -> str:
+def _config_block(scene, *, settings, centre, v0, drive, end_of_table, ramp_checks, derived) -> str:
     c = scene.data["contact"]
+    scaled = settings["density_scaling"]
     lines = [
         "# ==== BEGIN CONFIG (written by `gemwb export`; you may edit by hand) =========",
         f"SCENE_NAME = {scene.name!r}",
@@ -84,15 +90,25 @@ def _config_block(scene, *, settings, centre, v0, drive, end_of_table, ramp_chec
         f"PACKING_FILE = {PACKING_NAME!r}   # id,x,y,z,radius,role",
         f"TARGETS_FILE = {TARGETS_NAME!r}   # stage,phase,target_s* (stress) / target_e* (strain)",
         f"DRIVE = {drive!r}               # stress | strain",
-        f"RAMP_CHECKS = {int(ramp_checks)!r}              # strain drive: checks over which a stage's strain is ramped",
+        f"RAMP_CHECKS = {int(ramp_checks)!r}              "
+        "# strain drive: checks over which a stage's strain is ramped",
         f"KN = {float(c['kn'])!r}",
         f"KT = {float(c['kt'])!r}",
         f"FRICTION_DEG = {float(c['friction_deg'])!r}",
         f"BOUNDARY_ROTATION = {scene.data['boundary']['rotation']!r}",
         f"P0 = {float(scene.data['loading']['p0'])!r}",
-        f"CENTRE = {_literal(tuple(float(v) for v in centre))}   # reference centre c (centroid of boundary reference positions)",
+        f"CENTRE = {_literal(tuple(float(v) for v in centre))}   "
+        "# reference centre c (centroid of boundary reference positions)",
         f"V0 = {float(v0)!r}   # convex hull volume of the boundary reference centres",
         f"END_OF_TABLE = {end_of_table!r}   # end_reason when every stage was reached",
+        "# numbers computed once for every DEM engine (gem.engines.dem.derived_settings)",
+        f"DT = {derived['dt']!r}   # timestep = timestep_factor * DT_CRIT",
+        f"DT_CRIT = {derived['dt_crit']!r}   # sqrt(2 m_min / max(KN, 3.5 KT))",
+        f"M_MIN = {derived['mass_min']!r}   # lightest free sphere",
+        f"SERVO_MODULUS = {derived['servo_modulus']!r}   # servo M",
+        f"SERVO_MODULUS_SOURCE = {derived['servo_modulus_source']!r}",
+        f"SPHERE_MASS = {float(derived['mass_max']) if scaled else None!r}"
+        "   # density scaling: every sphere's mass (None: off)",
         f"SETTINGS = {_literal(settings)}",
         "",
     ]
@@ -120,9 +136,10 @@ def export(scene, out_dir: Path, *, strain_stages=None, ramp_checks: int = 20) -
     ``strain_stages`` (tests, sanity checks): rows ``(ex, ey, ez)`` of boundary strain to
     drive to instead of the scene's stress stages.
     """
-    from gem.loadpath import boundary_centre, stage_targets
-    from gem.measures import hull_volume
-    from gem.packing import read_packing
+    from gem.core.loadpath import boundary_centre, stage_targets
+    from gem.core.measures import hull_volume
+    from gem.core.packing import read_packing
+    from gem.engines.dem import derived_settings
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -131,6 +148,9 @@ def export(scene, out_dir: Path, *, strain_stages=None, ramp_checks: int = 20) -
     centre = boundary_centre(packing)
     v0 = hull_volume(packing.pos[packing.boundary])
     settings = _settings(scene)
+    derived = derived_settings(
+        packing, scene.data["contact"], settings, scene.data["boundary"]["rotation"]
+    )
 
     if strain_stages is None:
         targets = stage_targets(scene)
@@ -138,26 +158,51 @@ def export(scene, out_dir: Path, *, strain_stages=None, ramp_checks: int = 20) -
         cols = ["target_sx", "target_sy", "target_sz"]
         n_shear = int((targets["phase"] == "shear").sum())
         load = scene.data["loading"]
-        end_of_table = "max_stages" if load["path"] != "isotropic" and n_shear >= load["max_stages"] else "path_complete"
+        end_of_table = (
+            "max_stages"
+            if load["path"] != "isotropic" and n_shear >= load["max_stages"]
+            else "path_complete"
+        )
     else:
-        e = pd.DataFrame([tuple(float(v) for v in r) for r in strain_stages], columns=["target_ex", "target_ey", "target_ez"])
-        targets = pd.concat([pd.DataFrame({"stage": range(1, len(e) + 1), "phase": "strain"}), e], axis=1)
+        e = pd.DataFrame(
+            [tuple(float(v) for v in r) for r in strain_stages],
+            columns=["target_ex", "target_ey", "target_ez"],
+        )
+        targets = pd.concat(
+            [pd.DataFrame({"stage": range(1, len(e) + 1), "phase": "strain"}), e], axis=1
+        )
         drive = "strain"
         cols = list(e.columns)
         end_of_table = "path_complete"
+    extra = ["control", "target_ez"] if drive == "stress" else []
     with open(out_dir / TARGETS_NAME, "w") as fh:
-        fh.write(",".join(["stage", "phase"] + cols) + "\n")
+        fh.write(",".join(["stage", "phase"] + cols + extra) + "\n")
         for row in targets.itertuples(index=False):
             d = row._asdict()
-            fh.write(f"{int(d['stage'])},{d['phase']}," + ",".join("%.17g" % float(d[c]) for c in cols) + "\n")
+            fh.write(
+                f"{int(d['stage'])},{d['phase']},"
+                + ",".join("%.17g" % float(d[c]) for c in cols)
+                + ("," + d["control"] + "," + "%.17g" % float(d["target_ez"]) if extra else "")
+                + "\n"
+            )
 
     text = TEMPLATE.read_text()
     begin = text.index("# ==== BEGIN CONFIG")
     end = text.index("# ==== END CONFIG")
-    text = (text[:begin]
-            + _config_block(scene, settings=settings, centre=centre, v0=v0, drive=drive,
-                            end_of_table=end_of_table, ramp_checks=ramp_checks)
-            + text[end:])
+    text = (
+        text[:begin]
+        + _config_block(
+            scene,
+            settings=settings,
+            centre=centre,
+            v0=v0,
+            drive=drive,
+            end_of_table=end_of_table,
+            ramp_checks=ramp_checks,
+            derived=derived,
+        )
+        + text[end:]
+    )
     text = text.replace("# @@HEADER@@", _header(scene, settings), 1)
     script = out_dir / SCRIPT_NAME
     script.write_text(text)
@@ -180,7 +225,7 @@ def _read_csv(path: Path, columns: list[str]) -> pd.DataFrame:
 def parse(work_dir: Path):
     """``raw/*.csv`` + ``raw/end.json`` -> :class:`gem.engines.dem.RawRun`."""
     from gem.engines.dem import RawRun
-    from gem.errors import EngineError
+    from gem.core.errors import EngineError
 
     raw = Path(work_dir) / RAW_DIR
     end_path = raw / "end.json"
@@ -188,13 +233,15 @@ def parse(work_dir: Path):
         raise EngineError(f"YADE wrote no {RAW_DIR}/end.json (the script did not finish)")
     end = json.loads(end_path.read_text())
     if end.get("end_reason") in ("error", "timeout", None):
-        raise EngineError(f"YADE script ended with {end.get('end_reason')!r}: {end.get('end_detail')}",
-                          end.get("traceback", ""))
-    stages = _read_csv(raw / "stages.csv", STAGE_COLUMNS)
+        raise EngineError(
+            f"YADE script ended with {end.get('end_reason')!r}: {end.get('end_detail')}",
+            end.get("traceback", ""),
+        )
+    stages = _read_csv(raw / "stages.csv", dem.RAW_STAGE_TABLE)
     stages["phase"] = stages["phase"].astype(str)
     for c in ("stage", "steps", "converged"):
         stages[c] = stages[c].astype(int)
-    contacts = _read_csv(raw / "contacts.csv", CONTACT_COLUMNS)
+    contacts = _read_csv(raw / "contacts.csv", dem.RAW_CONTACT_TABLE)
     for c in ("stage", "id1", "id2"):
         contacts[c] = contacts[c].astype(int)
     positions = _read_csv(raw / "positions.csv", POSITION_COLUMNS)
@@ -203,10 +250,23 @@ def parse(work_dir: Path):
     if len(stages) and (stages["converged"].iloc[:-1] == 0).any():
         raise EngineError("YADE output: a non-converged stage before the last row")
     extra = {
-        "yade": {k: end[k] for k in ("dt", "dt_crit", "dt_formula", "m_min", "servo_modulus",
-                                     "servo_modulus_source", "steps_total", "wall_s",
-                                     "contact_detection", "stages_recorded", "yade_version")
-                 if k in end},
+        "yade": {
+            k: end[k]
+            for k in (
+                "dt",
+                "dt_crit",
+                "dt_formula",
+                "m_min",
+                "servo_modulus",
+                "servo_modulus_source",
+                "steps_total",
+                "wall_s",
+                "contact_detection",
+                "stages_recorded",
+                "yade_version",
+            )
+            if k in end
+        },
         "density_scaling": bool(end.get("settings", {}).get("density_scaling", False)),
     }
     dens = end.get("density_by_id", {})
@@ -215,5 +275,11 @@ def parse(work_dir: Path):
         extra["yade"]["density_min_max"] = [min(vals), max(vals)]
         if extra["density_scaling"]:
             extra["yade"]["density_by_id"] = dens
-    return RawRun(stages=stages, contacts=contacts, positions=positions,
-                  end_reason=end["end_reason"], end_detail=end.get("end_detail", ""), extra_meta=extra)
+    return RawRun(
+        stages=stages,
+        contacts=contacts,
+        positions=positions,
+        end_reason=end["end_reason"],
+        end_detail=end.get("end_detail", ""),
+        extra_meta=extra,
+    )

@@ -1,4 +1,6 @@
-"""Contact kinematics and forces for one trial configuration (paper eq. 1–6, SPEC §2).
+"""Contact kinematics and forces for one trial configuration.
+
+Paper eq. 1–6, docs/model.md §2–§4.
 
 DOFs per sphere are ``(Δx, Δy, Δz, rΔωx, rΔωy, rΔωz)``: rotations scaled by the radius so
 all six have length units. For a contact between A (id1) and B (id2), with the unit
@@ -13,6 +15,7 @@ incrementally (``Δft = −kt Δd_t``), rotated with the contact frame, capped b
 The generalised force on the particles is ``Bᵀ f`` (moments divided by r), which is why
 the scaled DOFs make the stiffness ``Bᵀ D B`` symmetric in the elastic case.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -30,13 +33,22 @@ def skew(n: np.ndarray) -> np.ndarray:
     return s
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a × b of (m,3) arrays (np.cross costs ~10x more per call at small m)."""
+    out = np.empty((len(a), 3))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
 def rotate_to(v: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Rotate vectors v by the smallest rotation taking unit a onto unit b (row-wise).
 
     This is how a DEM code carries the tangential force with a rotating contact frame;
     for a ⟂ v it keeps |v| and makes v ⟂ b.
     """
-    axis = np.cross(a, b)
+    axis = cross(a, b)
     s = np.linalg.norm(axis, axis=1)
     c = np.einsum("ij,ij->i", a, b)
     out = v.copy()
@@ -44,49 +56,64 @@ def rotate_to(v: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if k.any():
         u = axis[k] / s[k, None]
         vk = v[k]
-        out[k] = (vk * c[k, None] + np.cross(u, vk) * s[k, None]
-                  + u * np.einsum("ij,ij->i", u, vk)[:, None] * (1.0 - c[k, None]))
+        out[k] = (
+            vk * c[k, None]
+            + cross(u, vk) * s[k, None]
+            + u * np.einsum("ij,ij->i", u, vk)[:, None] * (1.0 - c[k, None])
+        )
     return out
 
 
 def rotate_about(v: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rodrigues rotation of v about unit axes by angles (row-wise)."""
     c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
-    return v * c + np.cross(axis, v) * s + axis * np.einsum("ij,ij->i", axis, v)[:, None] * (1.0 - c)
+    return v * c + cross(axis, v) * s + axis * np.einsum("ij,ij->i", axis, v)[:, None] * (1.0 - c)
 
 
 @dataclass
 class ContactLaw:
     kn: float
     kt: float
-    mu: float           # tan(friction angle)
-    touch_tol: float    # relative gap still counted as touching
+    mu: float  # tan(friction angle)
+    touch_tol: float  # relative gap still counted as touching
 
 
 @dataclass
 class ContactState:
     """Trial contact state of all candidate pairs (arrays over candidates)."""
 
-    normal: np.ndarray      # (m,3) A→B
-    branch: np.ndarray      # (m,3) x_B − x_A (reference branch in small-displacement mode)
-    dist: np.ndarray        # (m,)
-    overlap: np.ndarray     # (m,)
-    active: np.ndarray      # (m,) bool: touching or overlapping (carries stiffness)
-    fn: np.ndarray          # (m,)
-    ft: np.ndarray          # (m,3) tangential force on B
-    ft_trial: np.ndarray    # (m,3)
-    sliding: np.ndarray     # (m,) bool (return mapping was active)
-    slip: np.ndarray        # (m,) plastic slip length this stage
-    D: np.ndarray           # (m,3,3) consistent tangent: d f / d Δd = −D
-    geo: np.ndarray         # (m,) fn/dist: geometric (rotating-normal) stiffness on Δl
+    normal: np.ndarray  # (m,3) A→B
+    branch: np.ndarray  # (m,3) x_B − x_A (reference branch in small-displacement mode)
+    dist: np.ndarray  # (m,)
+    overlap: np.ndarray  # (m,)
+    active: np.ndarray  # (m,) bool: touching or overlapping (carries stiffness)
+    fn: np.ndarray  # (m,)
+    ft: np.ndarray  # (m,3) tangential force on B
+    ft_trial: np.ndarray  # (m,3)
+    sliding: np.ndarray  # (m,) bool (return mapping was active)
+    slip: np.ndarray  # (m,) plastic slip length this stage
+    D: np.ndarray  # (m,3,3) consistent tangent: d f / d Δd = −D
+    geo: np.ndarray  # (m,) fn/dist: geometric (rotating-normal) stiffness on Δl
 
     @property
     def force(self) -> np.ndarray:
         return self.fn[:, None] * self.normal + self.ft
 
 
-def evaluate(law: ContactLaw, pairs, radius, ref_pos, u, disp, theta, ft_old, n_old, *,
-             small: bool, rotations: bool = True) -> ContactState:
+def evaluate(
+    law: ContactLaw,
+    pairs,
+    radius,
+    ref_pos,
+    u,
+    disp,
+    theta,
+    ft_old,
+    n_old,
+    *,
+    small: bool,
+    rotations: bool = True,
+) -> ContactState:
     """Forces of all candidate pairs for a trial configuration.
 
     ref_pos: reference centres (N,3); u: displacement from the reference (N,3); disp:
@@ -101,23 +128,25 @@ def evaluate(law: ContactLaw, pairs, radius, ref_pos, u, disp, theta, ft_old, n_
     dist0 = np.linalg.norm(l0, axis=1)
     du = u[b] - u[a]
     if small:
-        l = l0
+        branch = l0
         n = l0 / dist0[:, None]
         overlap = (rsum - dist0) - np.einsum("ij,ij->i", n, du)
         dist = rsum - overlap
     else:
-        l = l0 + du
-        dist = np.linalg.norm(l, axis=1)
-        n = l / dist[:, None]
+        branch = l0 + du
+        dist = np.linalg.norm(branch, axis=1)
+        n = branch / dist[:, None]
         # |l0 + du| − |l0| without cancellation: (2 l0·du + |du|²)/(|l| + |l0|)
-        growth = (2.0 * np.einsum("ij,ij->i", l0, du) + np.einsum("ij,ij->i", du, du)) / (dist + dist0)
+        growth = (2.0 * np.einsum("ij,ij->i", l0, du) + np.einsum("ij,ij->i", du, du)) / (
+            dist + dist0
+        )
         overlap = (rsum - dist0) - growth
     active = overlap >= -law.touch_tol * rsum
     fn = np.where(active, law.kn * np.maximum(overlap, 0.0), 0.0)
 
     dd = disp[b] - disp[a]
     if rotations:
-        dd = dd + np.cross(n, theta[a]) + np.cross(n, theta[b])
+        dd = dd + cross(n, theta[a]) + cross(n, theta[b])
     ddt = dd - n * np.einsum("ij,ij->i", n, dd)[:, None]
     if small:
         ft_rot = ft_old
@@ -125,7 +154,10 @@ def evaluate(law: ContactLaw, pairs, radius, ref_pos, u, disp, theta, ft_old, n_
         ft_rot = rotate_to(ft_old, n_old, n)
         if rotations:
             # twist of the contact frame about n by the mean spin of the two spheres
-            spin = 0.5 * (np.einsum("ij,ij->i", theta[a], n) / radius[a] + np.einsum("ij,ij->i", theta[b], n) / radius[b])
+            spin = 0.5 * (
+                np.einsum("ij,ij->i", theta[a], n) / radius[a]
+                + np.einsum("ij,ij->i", theta[b], n) / radius[b]
+            )
             ft_rot = rotate_about(ft_rot, n, spin)
         ft_rot = ft_rot - n * np.einsum("ij,ij->i", n, ft_rot)[:, None]
     ft_trial = np.where(active[:, None], ft_rot - law.kt * ddt, 0.0)
@@ -149,11 +181,15 @@ def evaluate(law: ContactLaw, pairs, radius, ref_pos, u, disp, theta, ft_old, n_
         that = np.zeros((s.sum(), 3))
         pos_t = trial_norm[s] > 0
         that[pos_t] = ft_trial[s][pos_t] / trial_norm[s][pos_t, None]
-        ratio = np.where(trial_norm[s] > 0, limit[s] / np.where(trial_norm[s] > 0, trial_norm[s], 1.0), 0.0)
+        ratio = np.where(
+            trial_norm[s] > 0, limit[s] / np.where(trial_norm[s] > 0, trial_norm[s], 1.0), 0.0
+        )
         tt = that[:, :, None] * that[:, None, :]
-        Ds = (law.kn * n[s][:, :, None] * n[s][:, None, :]
-              + law.mu * law.kn * that[:, :, None] * n[s][:, None, :]
-              + law.kt * ratio[:, None, None] * (P[s] - tt))
+        Ds = (
+            law.kn * n[s][:, :, None] * n[s][:, None, :]
+            + law.mu * law.kn * that[:, :, None] * n[s][:, None, :]
+            + law.kt * ratio[:, None, None] * (P[s] - tt)
+        )
         D[s] = Ds
     # Touching but unloaded contacts (fn = 0) "slide" at any tangential trial; their
     # consistent tangent would drop kt and leave rotations without stiffness on the very
@@ -163,5 +199,17 @@ def evaluate(law: ContactLaw, pairs, radius, ref_pos, u, disp, theta, ft_old, n_
     D[unloaded] = law.kn * n[unloaded][:, :, None] * n[unloaded][:, None, :] + law.kt * P[unloaded]
     D[~active] = 0.0
     geo = np.where(active & ~np.full_like(active, small), fn / dist, 0.0)
-    return ContactState(normal=n, branch=l, dist=dist, overlap=overlap, active=active, fn=fn, ft=ft,
-                        ft_trial=ft_trial, sliding=sliding & (fn > 0), slip=slip, D=D, geo=geo)
+    return ContactState(
+        normal=n,
+        branch=branch,
+        dist=dist,
+        overlap=overlap,
+        active=active,
+        fn=fn,
+        ft=ft,
+        ft_trial=ft_trial,
+        sliding=sliding & (fn > 0),
+        slip=slip,
+        D=D,
+        geo=geo,
+    )

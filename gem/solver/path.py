@@ -1,57 +1,93 @@
-"""A whole load path: consolidation then shear, stage by stage, with sub-stepping.
+"""A whole load path: stage after stage, with sub-stepping.
 
-Each recorded stage is an equilibrium at its target stress. A stage that does not
-converge is split in halves (up to ``max_halvings`` times); if even the smallest piece
-fails, the assembly has lost stability there and the path ends — the paper's curves end
-the same way ("the unstable part is dropped").
+Each recorded stage is an equilibrium at its target. A stage that does not converge is
+split in halves (up to ``max_halvings`` times); if even the smallest piece fails, the path
+ends there — the paper's curves end the same way ("the unstable part is dropped").
+Plain arrays in (a :class:`~gem.solver.stage.Model`, a settings record, the stage targets),
+outcomes out; the engine adapter (gem.engines.gem) translates a scene.
 """
+
 from __future__ import annotations
 
-import math
-import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from gem.loadpath import boundary_centre
-from gem.measures import friction_coefficient, hull_volume
-from gem.solver import assembly, kinematics
-from gem.solver.newton import Equilibrium, Problem, StageResult, candidate_pairs, solve_stage
+from gem.solver import assembly
+from gem.solver.kinematics import rotate_to
+from gem.solver.linear import LinearSolver, choose, single_blas_thread
+from gem.solver.settings import Settings
+from gem.solver.stage import (
+    Equilibrium,
+    Model,
+    StageResult,
+    StageProblem,
+    Workspace,
+    candidate_pairs,
+    carry_history,
+    solve_stage,
+    stress_strain_tangent,
+)
 
 
-def models_rotations(scene) -> bool:
-    """Rotations carry stiffness only through tangential springs: without friction or kt,
-    the rotational DOFs are not modelled at all (no regularisation of a null space)."""
-    c = scene.data["contact"]
-    return scene.data["gem"]["rotations"] == "always" or (c["kt"] > 0 and c["friction_deg"] > 0)
+def initial_equilibrium(model: Model, settings: Settings) -> Equilibrium:
+    pairs = candidate_pairs(model.ref_pos, model.radius, settings.candidate_margin)
+    branch = model.ref_pos[pairs[:, 1]] - model.ref_pos[pairs[:, 0]]
+    return Equilibrium(
+        pos=model.ref_pos.copy(),
+        u=np.zeros_like(model.ref_pos),
+        strain=np.zeros(3),
+        pairs=pairs,
+        ft=np.zeros((len(pairs), 3)),
+        normal=branch / np.linalg.norm(branch, axis=1)[:, None],
+    )
 
 
-def build_problem(scene, packing) -> Problem:
-    g = scene.data["gem"]
-    c = scene.data["contact"]
-    # Work in coordinates about the boundary centre: overlaps are differences of nearly
-    # equal distances, and a scene placed far from the origin would otherwise lose
-    # digits to the absolute coordinates (the residual floor rises as eps·|x|/overlap).
-    centre = boundary_centre(packing)
-    ref = packing.pos - centre
-    rotations = models_rotations(scene)
-    frozen = np.zeros(packing.n, bool)
-    frozen[packing.rattlers] = True
-    dofs = assembly.make_dofmap(packing.boundary, ref, np.zeros(3), rotations=rotations,
-                                boundary_rotation_free=scene.data["boundary"]["rotation"] == "free", frozen=frozen)
-    law = kinematics.ContactLaw(kn=c["kn"], kt=c["kt"], mu=friction_coefficient(c["friction_deg"]), touch_tol=g["touch_tol"])
-    return Problem(radius=packing.radius, boundary=packing.boundary, ref_pos=ref, centre=np.zeros(3),
-                   volume0=hull_volume(ref[packing.boundary]), law=law, dofs=dofs,
-                   small=g["geometry"] == "small", tolerance=g["tolerance"], max_iterations=g["max_iterations"],
-                   max_strain_increment=g["max_strain_increment"], p_scale=scene.data["loading"]["p0"],
-                   jump_factor=g["jump_factor"])
+def make_workspace(model: Model, settings: Settings, frozen: np.ndarray) -> Workspace:
+    def dofs_for(held):
+        return assembly.make_dofmap(
+            model.boundary,
+            model.ref_pos,
+            np.zeros(3),
+            rotations=settings.rotations,
+            boundary_rotation_free=settings.boundary_rotation_free,
+            frozen=held,
+        )
+
+    dofs = dofs_for(frozen)
+    return Workspace(dofs, LinearSolver(choose(dofs.size, settings.linear_solver)), dofs_for)
 
 
-def initial_equilibrium(prob: Problem) -> Equilibrium:
-    pairs = candidate_pairs(prob.ref_pos, prob.radius, prob.candidate_margin)
-    l = prob.ref_pos[pairs[:, 1]] - prob.ref_pos[pairs[:, 0]]
-    return Equilibrium(pos=prob.ref_pos.copy(), u=np.zeros_like(prob.ref_pos), strain=np.zeros(3), pairs=pairs, ft=np.zeros((len(pairs), 3)),
-                       normal=l / np.linalg.norm(l, axis=1)[:, None])
+def loaded_contacts(model: Model, pairs: np.ndarray, contacts) -> np.ndarray:
+    """(N,) number of load-carrying contacts (fn > 0) of every sphere."""
+    count = np.zeros(model.n, int)
+    np.add.at(count, pairs[contacts.fn > 0].ravel(), 1)
+    return count
+
+
+def overlapping_contacts(model: Model, pairs: np.ndarray, contacts) -> np.ndarray:
+    """(N,) number of contacts with positive overlap per sphere (geometry only: also those of
+    detached spheres, whose contacts carry nothing while they are detached)."""
+    count = np.zeros(model.n, int)
+    np.add.at(count, pairs[contacts.overlap > 0].ravel(), 1)
+    return count
+
+
+def touching_contacts(model: Model, pairs: np.ndarray, contacts) -> np.ndarray:
+    """(N,) number of touching or overlapping contacts (they carry stiffness) per sphere."""
+    count = np.zeros(model.n, int)
+    np.add.at(count, pairs[contacts.active].ravel(), 1)
+    return count
+
+
+@dataclass
+class StageTarget:
+    stage: int
+    phase: str
+    stress: np.ndarray  # (3,) target normal stresses
+    strain_control: np.ndarray  # (3,) bool: axis prescribed by strain ("mixed" stages)
+    strain: np.ndarray  # (3,) where strain_control: the prescribed strain's change since
+    # the end of the last stress-controlled stage (docs/model.md, mixed control)
 
 
 @dataclass
@@ -66,38 +102,245 @@ class StageOutcome:
     equilibrium: Equilibrium | None
     reason: str = ""
     jump_ratio: float = 0.0
+    history: list | None = None
+    detached: np.ndarray | None = None  # ids of spheres outside the unknowns after the stage
+    end: tuple | None = None  # a failed stage: (reason, details) from classify_failure
 
 
-def advance(prob: Problem, eq: Equilibrium, start: np.ndarray, target: np.ndarray, halvings_left: int,
-            deadline: float | None) -> tuple[StageResult, int]:
-    """Reach ``target`` from ``eq`` (at stress ``start``), halving the step on failure."""
-    res = solve_stage(prob, eq, target, deadline=deadline)
-    if res.converged or halvings_left == 0 or res.reason == "wall-clock limit":
+def advance(
+    model: Model,
+    settings: Settings,
+    ws: Workspace,
+    eq: Equilibrium,
+    start: StageTarget,
+    target: StageTarget,
+    halvings_left: int,
+) -> tuple[StageResult, int]:
+    """Reach ``target`` from ``eq`` (at ``start``), halving the step on failure, and while
+    a sliding contact's force turns by more than ``settings.path_tolerance`` (radians) in
+    one step: the Coulomb corrector integrates a step in one backward-Euler update, exact
+    for a fixed slip direction, off by O(turn) otherwise (docs/model.md, "Event-resolved
+    stages and detachment")."""
+    res = solve_stage(
+        model,
+        settings,
+        ws,
+        eq,
+        target.stress,
+        strain_control=target.strain_control,
+        target_strain=target.strain,
+    )
+    accurate = (
+        not res.converged
+        or settings.path_tolerance <= 0
+        or slip_turn(model, eq, res.equilibrium, settings.small) <= settings.path_tolerance
+    )
+    if (res.converged and accurate) or halvings_left == 0 or res.reason == "wall-clock limit":
         return res, 1
-    mid = 0.5 * (start + target)
-    first, n1 = advance(prob, eq, start, mid, halvings_left - 1, deadline)
+    mid = StageTarget(
+        target.stage,
+        target.phase,
+        0.5 * (start.stress + target.stress),
+        target.strain_control,
+        np.where(target.strain_control, 0.5 * (eq.strain + target.strain), target.strain),
+    )
+    first, n1 = advance(model, settings, ws, eq, start, mid, halvings_left - 1)
     if not first.converged:
         first.iterations += res.iterations
         return first, n1 + 1
-    second, n2 = advance(prob, first.equilibrium, mid, target, halvings_left - 1, deadline)
+    second, n2 = advance(model, settings, ws, first.equilibrium, mid, target, halvings_left - 1)
     second.iterations += res.iterations + first.iterations
     return second, n1 + n2 + 1
 
 
-def run_path(scene, packing, targets, *, timeout_s: float | None = None):
-    """Yield a :class:`StageOutcome` per stage until the path ends (the last may be failed)."""
-    prob = build_problem(scene, packing)
-    eq = initial_equilibrium(prob)
-    halvings = scene.data["gem"]["max_halvings"]
-    deadline = time.monotonic() + timeout_s if timeout_s else None
-    start = np.zeros(3)
-    for row in targets.itertuples(index=False):
-        target = np.array([row.target_sx, row.target_sy, row.target_sz], float)
-        res, pieces = advance(prob, eq, start, target, halvings, deadline)
-        out = StageOutcome(stage=int(row.stage), phase=row.phase, target=target, converged=res.converged,
-                           iterations=res.iterations, residual=res.residual, substeps=pieces,
-                           equilibrium=res.equilibrium, reason=res.reason, jump_ratio=res.jump_ratio)
-        yield out, prob
+def slip_turn(model: Model, before: Equilibrium, after: Equilibrium, small: bool) -> float:
+    """Largest angle (radians) between a contact's tangential force at ``before`` (carried
+    to its frame at ``after``) and at ``after``, over the contacts sliding at ``after``."""
+    cs = after.contacts
+    sliding = cs.sliding
+    if not sliding.any():
+        return 0.0
+    ft0, n0 = carry_history(before, after.pairs, model.n)
+    if not small:
+        ft0 = rotate_to(ft0, n0, cs.normal)
+    a, b = ft0[sliding], cs.ft[sliding]
+    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    ok = (na > 0) & (nb > 0)
+    if not ok.any():
+        return 0.0
+    cos = np.einsum("ij,ij->i", a[ok], b[ok]) / (na[ok] * nb[ok])
+    return float(np.max(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def run_path(model: Model, settings: Settings, targets, frozen: np.ndarray, ws=None):
+    """Yield a :class:`StageOutcome` per :class:`StageTarget` until the path ends (the last
+    may be failed). ``frozen``: spheres that start detached (the packing's rattlers)."""
+    ws = ws or make_workspace(model, settings, frozen)
+    with single_blas_thread(ws.linear.kind):
+        yield from _stages(model, settings, ws, targets, np.asarray(frozen, bool).copy())
+
+
+MAX_DETACH_ROUNDS = 4
+
+
+def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
+    """Stage after stage, with detachment and re-contact (docs/model.md, "Event-resolved
+    stages and detachment"): a sphere left without a load-carrying contact leaves the
+    unknowns and stays where it is, as it floats at rest in damped DEM; its candidate pairs
+    are still evaluated (they act on its neighbours once they close); when one of its
+    contacts carries load again it rejoins the unknowns, if the stage then still has an
+    equilibrium; if it has none, the sphere stays out and its contacts carry nothing (it
+    overlaps its neighbours: reported, as the detached spheres are)."""
+    eq = initial_equilibrium(model, settings)
+    start = StageTarget(0, "start", np.zeros(3), np.zeros(3, bool), np.zeros(3))
+    internal = ~model.boundary
+    refused = np.full(model.n, -1)  # loaded-contact count at a refused rejoin
+    ws.set_frozen(detached)
+    base = eq.strain.copy()  # the strain at the end of the last stress-controlled stage
+    for target in targets:
+        if target.strain_control.any():
+            target = replace(
+                target, strain=np.where(target.strain_control, base + target.strain, 0.0)
+            )
+        res, pieces = advance(model, settings, ws, eq, start, target, settings.max_halvings)
+        for _round in range(MAX_DETACH_ROUNDS):
+            if res.converged or res.last_state is None or res.reason == "wall-clock limit":
+                break
+            # spheres that lost every contact in the last trial: a singular system, not a
+            # loss of stability of the assembly. Hold them where they were and solve again.
+            st = res.last_state
+            lost = internal & ~detached & (touching_contacts(model, st.pairs, st.contacts) == 0)
+            if not lost.any():
+                break
+            detached = detached | lost
+            ws.set_frozen(detached)
+            res, more = advance(model, settings, ws, eq, start, target, settings.max_halvings)
+            pieces += more
+        if res.converged:
+            new = res.equilibrium
+            loads = loaded_contacts(model, new.pairs, new.contacts)
+            closed = overlapping_contacts(model, new.pairs, new.contacts)
+            back = detached & internal & (closed > 0) & (closed != refused)
+            if back.any():
+                # a contact of a detached sphere closed: rejoin, if the stage still converges
+                trial = detached & ~back
+                ws.set_frozen(trial)
+                again, more = advance(model, settings, ws, eq, start, target, settings.max_halvings)
+                pieces += more
+                if again.converged:
+                    res, detached = again, trial
+                    new = res.equilibrium
+                    loads = loaded_contacts(model, new.pairs, new.contacts)
+                else:
+                    # no equilibrium with it: it stays out until its contacts change
+                    refused = np.where(back, closed, refused)
+                    ws.set_frozen(detached)
+            left = internal & ~detached & (loads == 0)
+            if left.any():
+                # no load-carrying contact at equilibrium: its position is undetermined
+                # (it only touches); from now on it stays where it is
+                detached = detached | left
+                ws.set_frozen(detached)
+        out = StageOutcome(
+            stage=target.stage,
+            phase=target.phase,
+            target=target.stress,
+            converged=res.converged,
+            iterations=res.iterations,
+            residual=res.residual,
+            substeps=pieces,
+            equilibrium=res.equilibrium,
+            reason=res.reason,
+            jump_ratio=res.jump_ratio,
+            history=res.history,
+            detached=np.flatnonzero(detached),
+        )
+        if not res.converged and res.reason != "wall-clock limit":
+            try:
+                out.end = classify_failure(model, settings, ws, eq, out, target)
+            except Exception as exc:  # the diagnosis must not hide the failure itself
+                out.end = ("no_equilibrium", {"failure": res.reason, "diagnosis_error": str(exc)})
+        yield out
         if not res.converged:
             return
         eq, start = res.equilibrium, target
+        if not target.strain_control.any():
+            base = eq.strain.copy()
+
+
+PEAK_TANGENT_RATIO = 0.05  # smallest tangent eigenvalue / elastic one below this: a peak
+INTERNAL_SINGULAR = 1e-6  # internal stiffness eigenvalue / kn at or below this: a mechanism
+
+
+def next_statuses(model: Model, settings: Settings, ws: Workspace, eq, target: StageTarget):
+    """Contact states one tangent (predictor) step from ``eq`` towards ``target``: the
+    statuses the path takes after its next contact event (e.g. contacts reaching the
+    Coulomb cone together). None when the step cannot be taken."""
+    prob = StageProblem(
+        model, settings, ws, eq, eq.pairs, target.stress, target.strain_control, target.strain
+    )
+    z0 = prob.initial_guess()
+    state = prob.evaluate(z0)
+    ws.linear.key = None
+    dz = ws.linear.solve(prob.jacobian(z0, state), -state.residual)
+    if dz is None or not np.all(np.isfinite(dz)):
+        return state
+    return prob.evaluate(z0 + prob.limit_step(z0, dz))
+
+
+def classify_failure(
+    model: Model, settings: Settings, ws: Workspace, eq, failed: StageOutcome, target: StageTarget
+):
+    """Why the path ended at ``failed`` after the equilibrium ``eq`` (docs/model.md, "End of
+    path"): ``peak`` when the stress–strain tangent (internal DOFs condensed out) has become
+    (nearly) singular — its smallest eigenvalue below PEAK_TANGENT_RATIO of the all-sticking
+    one — either at ``eq`` or with the contact statuses of the tangent step beyond it (a
+    non-smooth peak: contacts that start sliding together), or when the internal stiffness
+    is no longer positive definite (a bifurcation, or a mechanism: smallest eigenvalue of
+    its symmetric part ≤ INTERNAL_SINGULAR·kn), or when every sub-step of the failed stage
+    asked for a strain jump beyond the limit (the assembly flows); else ``no_equilibrium``.
+    Returns (reason, details): both ratios, the mechanism (contacts sliding, contacts
+    opening with the step), the detached spheres and the residual history."""
+    if eq.contacts is None:  # failed at the first stage: the state of the packing as given
+        prob = StageProblem(model, settings, ws, eq, eq.pairs, np.zeros(3))
+        eq.contacts = prob.evaluate(prob.initial_guess()).contacts
+    tangent, elastic, internal = stress_strain_tangent(model, settings, ws, eq)
+    beyond = next_statuses(model, settings, ws, eq, target)
+    cs_next = beyond.contacts
+    after = Equilibrium(
+        eq.pos, eq.u, eq.strain, eq.pairs, eq.ft, eq.normal, Q=eq.Q, contacts=cs_next
+    )
+    tangent_next, _, internal_next = stress_strain_tangent(model, settings, ws, after)
+    ratio = tangent / elastic if elastic > 0 else 0.0
+    ratio_next = tangent_next / elastic if elastic > 0 else 0.0
+    cs = eq.contacts
+    details = {
+        "tangent_ratio": float(ratio),
+        "tangent_ratio_next": float(ratio_next),
+        "elastic_min_eig": float(elastic),
+        "internal_min_eig": internal,
+        "internal_min_eig_next": internal_next,
+        "sliding_contacts": [[int(a), int(b)] for a, b in eq.pairs[cs_next.sliding]],
+        "starting_to_slide": [[int(a), int(b)] for a, b in eq.pairs[cs_next.sliding & ~cs.sliding]],
+        "opening_contacts": [
+            [int(a), int(b)] for a, b in eq.pairs[(cs.fn > 0) & (cs_next.fn <= 0)]
+        ],
+        "detached_spheres": [
+            int(i) for i in (failed.detached if failed.detached is not None else [])
+        ],
+        "residual_history": [float(r) for r in (failed.history or [])],
+        "failure": failed.reason,
+    }
+    # internal stiffness a millionth of one contact's kn or less: a mechanism (fcc14
+    # mu_sigma = -0.5 ends with 9.5e-6 = 7e-8 kn once its y-face spheres detach)
+    soft = INTERNAL_SINGULAR * model.law.kn
+    unstable = any(v is not None and v <= soft for v in (internal, internal_next))
+    # every sub-step of the stage asked for a strain jump beyond settings.max_strain_increment
+    # (stage strains are ~1e-5): the compliance is unbounded at this load, the assembly flows
+    # — a non-smooth peak whose mechanism the tangent at the last equilibrium cannot show
+    # (FCC block: inclined contacts sliding and in-plane ones opening at once at Thornton's
+    # ratio, one stage above the last equilibrium, whose tangent is still 0.42 elastic)
+    flows = (failed.reason or "").startswith("strain jump")
+    details["flows"] = bool(flows)
+    peak = min(ratio, ratio_next) < PEAK_TANGENT_RATIO or unstable or flows
+    return ("peak" if peak else "no_equilibrium"), details

@@ -6,16 +6,16 @@
 # overrides:  loading.mu_sigma=0.5
 # packing:    /work/main/reference_runs/packings/fcc14.csv  (copied beside this script as packing.csv)
 # contact:    kn = 142.2, kt = 99.54, friction = 25.0 deg
-# loading:    {"p0": 5.0, "iso_increment": 0.06, "path": "constant_p", "mu_sigma": 0.5, "increment": 0.06, "max_stages": 2000}
+# loading:    {"p0": 5.0, "iso_increment": 0.06, "path": "constant_p", "mu_sigma": 0.5, "increment": 0.06, "max_stages": 2000, "control": "stress", "strain_increment": 0.0}
 # settings:   [yade] {"damping": 0.8, "timestep_factor": 0.2, "unbalanced_tol": 0.0001, "stress_tol": 0.0001, "servo_gain": 1.0, "check_interval": 50, "max_steps_per_stage": 200000, "max_strain": 0.2, "density": 2.65, "density_scaling": false, "timeout_s": 3600.0, "slip_eps": 0.001, "servo_modulus": 0.0, "progress_every": 50}
-# written by: gem-workbench 0.1.0 (gemwb export --engine yade), 2026-12-12T14:45:28+00:00
+# written by: gem-workbench 0.1.0 (gemwb export --engine yade), 2026-12-15T18:30:13+00:00
 #  Run:     yade -n -x yade_script.py        (working directory = this folder)
 #  Reads:   the packing CSV beside it (columns id,x,y,z,radius,role)
 #  Writes:  raw/stages.csv, raw/contacts.csv, raw/positions.csv, raw/end.json
 #  Exit:    0 when the load path ended for a recorded reason (end.json:
 #           end_reason), 1 on a Python error, 3 on the script's own time limit.
 #
-#  Model (SPEC section 2, engine contract "Stage protocol"):
+#  Model (docs/model.md section 3, docs/engines.md "The stage protocol"):
 #   * spheres, FrictMat / Ig2_Sphere_Sphere_ScGeom / Ip2_FrictMat_FrictMat_FrictPhys /
 #     Law2_ScGeom_FrictPhys_CundallStrack: linear springs, incremental shear
 #     force rotated with the contact frame, Coulomb cap, no tension, no rolling
@@ -32,22 +32,24 @@
 #         x_b = c + (I - E) (X_b - c),   E = diag(ex, ey, ez), compression > 0.
 #   * internal spheres free in 6 DOF, Cundall local damping (NewtonIntegrator).
 #   * contact detection: Bo1_Sphere_Aabb and Ig2 with factor 1 (a contact exists
-#     iff overlap > 0, the SPEC's criterion) and the collider's Verlet distance
+#     iff overlap > 0, docs/model.md section 3) and the collider's Verlet distance
 #     (default: half the smallest radius), so a pair that starts exactly
 #     touching is already a collider candidate and becomes a contact in the
 #     very step its overlap turns positive, with zero force at that moment.
-#   * timestep: dt = timestep_factor * dt_crit, with the critical step of the
-#     stiffest single contact between the two lightest free spheres:
+#   * timestep DT = timestep_factor * DT_CRIT (numbers in the CONFIG block,
+#     computed by the workbench once for every DEM engine), with the critical
+#     step of the stiffest single contact between the two lightest free spheres:
 #         dt_crit = 2 / omega_max,  omega_max^2 = 2 * k_max / m_min,
 #         k_max = max(KN, 3.5 * KT)
 #     (3.5 KT: a tangential spring acting on a free sphere moves its contact
 #     point through translation AND rotation, 1/m + r^2/I = 3.5/m for a solid
 #     sphere; the factor 2 is the reduced mass of two free spheres).
-#   * density scaling (optional): every sphere gets the mass of the heaviest one
-#     (density_i = density * (R_max / R_i)^3, inertia 0.4 m R_i^2). Mass does
-#     not enter the quasi-static answer; equal masses give every sphere the same
-#     critical step. The densities used are written into raw/end.json.
-#   * stress (compression positive), contact (Love-Weber) form of SPEC section 2
+#   * density scaling (optional): every sphere gets the mass SPHERE_MASS of the
+#     mean sphere volume (density_i = SPHERE_MASS / (4/3 pi R_i^3), inertia
+#     0.4 m R_i^2). Mass does not enter the quasi-static answer; equal masses
+#     give every sphere the same critical step. The densities used are written
+#     into raw/end.json.
+#   * stress (compression positive), contact (Love-Weber) form, docs/model.md section 6
 #         sigma_ij = (1/V) sum_c f_i l_j,   V = V0 (1-ex)(1-ey)(1-ez)
 #     = -getStress(V) (YADE's is tension positive; it sums over all real
 #     interactions, f = normalForce + shearForce, l = x2 - x1). It equals the
@@ -55,8 +57,13 @@
 #     spheres' unbalanced forces, and costs ~5 us instead of a Python loop.
 #   * servo, after every chunk of check_interval steps:
 #         E_i += servo_gain * (T_i - sigma_i) / M
-#     (a compressive stress below target compresses more). M is a fixed
-#     modulus estimate (see servo_modulus below).
+#     (a compressive stress below target compresses more). M = SERVO_MODULUS
+#     (CONFIG block): the largest eigenvalue of the affine (Voigt) stiffness
+#     of the initially touching pairs, an upper bound of the tangent stiffness,
+#     so servo_gain <= 1 does not overshoot a stage quasi-statically.
+#   * mixed control (targets.csv control = "mixed"): the servo holds only
+#     sigma_x, sigma_y; E_z = E_z(end of the last stress-controlled stage) +
+#     target_ez is prescribed and sigma_z is an output (not checked).
 #   * a stage is recorded when max_i |sigma_i - T_i| <= stress_tol * P0 AND
 #     unbalancedForce() <= unbalanced_tol at a check; then the next stage
 #     starts. A stage not reached within max_steps_per_stage ends the path
@@ -92,6 +99,13 @@ P0 = 5.0
 CENTRE = (0.0, 0.0, 0.0)   # reference centre c (centroid of boundary reference positions)
 V0 = 2.2627416997969516e-05   # convex hull volume of the boundary reference centres
 END_OF_TABLE = 'path_complete'   # end_reason when every stage was reached
+# numbers computed once for every DEM engine (gem.engines.dem.derived_settings)
+DT = 5.048698018969931e-05   # timestep = timestep_factor * DT_CRIT
+DT_CRIT = 0.00025243490094849653   # sqrt(2 m_min / max(KN, 3.5 KT))
+M_MIN = 1.1100294042683935e-05   # lightest free sphere
+SERVO_MODULUS = 30165.175285418118   # servo M
+SERVO_MODULUS_SOURCE = 'largest eigenvalue of the affine stiffness of 36 touching pairs'
+SPHERE_MASS = None   # density scaling: every sphere's mass (None: off)
 SETTINGS = {
     'damping': 0.8,
     'timestep_factor': 0.2,
@@ -172,7 +186,9 @@ def read_targets(path):
         if rd.fieldnames is None or not set(["stage", "phase"] + cols).issubset(rd.fieldnames):
             fail("%s: columns must include stage,phase,%s" % (path, ",".join(cols)))
         for r in rd:
-            out.append((int(r["stage"]), r["phase"]) + tuple(float(r[c]) for c in cols))
+            mixed = DRIVE == "stress" and r.get("control", "stress") == "mixed"
+            out.append((int(r["stage"]), r["phase"]) + tuple(float(r[c]) for c in cols)
+                       + (mixed, float(r.get("target_ez") or 0.0)))
     if not out:
         fail("%s: no stages" % path)
     return out
@@ -198,7 +214,6 @@ def process_age():
 TIME_LIMIT = S["timeout_s"] - min(10.0, 0.1 * S["timeout_s"]) - process_age()
 
 # -------------------------------------------------------------- materials ----
-R_MAX = max(p[2] for p in PACK)
 RHO = {}
 ID_OF_BODY = {}          # YADE body id -> packing id
 BODY_OF_ID = {}
@@ -206,7 +221,7 @@ BODY_OF_ID = {}
 # poisson = 0, so kt = 0 uses poisson = 1e-300, whose product underflows to ks = 0.
 POISSON = KT / KN if KT > 0.0 else 1e-300
 for pid, pos, rad, is_b in PACK:
-    rho = S["density"] * ((R_MAX / rad) ** 3 if S["density_scaling"] else 1.0)
+    rho = S["density"] if SPHERE_MASS is None else SPHERE_MASS / (4.0 / 3.0 * math.pi * rad ** 3)
     mat = O.materials.append(FrictMat(young=KN / rad, poisson=POISSON,
                                       frictionAngle=math.radians(FRICTION_DEG),
                                       density=rho, label="m%d" % pid))
@@ -238,50 +253,8 @@ O.engines = [
 ]
 
 # --------------------------------------------------------------- timestep ----
-free_masses = [O.bodies[i].state.mass for i in I_IDS] or [O.bodies[i].state.mass for i in B_IDS]
-M_MIN = min(free_masses)
-K_MAX = max(KN, 3.5 * KT)
-DT_CRIT = 2.0 / math.sqrt(2.0 * K_MAX / M_MIN)
-O.dt = S["timestep_factor"] * DT_CRIT
-
-
-# ------------------------------------------------- servo modulus estimate ----
-def modulus_estimate():
-    """Affine (Voigt) modulus of the initially touching pairs (gap <= 1e-6 (r1+r2)):
-        M = max_i (1/V0) sum_c l_c^2 (KN n_ci^4 + KT n_ci^2 (1 - n_ci^2)),
-    the stress sigma_ii per unit strain E_i if every sphere followed the boundary
-    strain. It bounds the true tangent modulus of that contact network from above,
-    so servo_gain <= 1 does not overshoot a stage quasi-statically. Never below
-    KN / (2 R_MAX) / 10, so that a packing without initial contacts still moves."""
-    if S["servo_modulus"] > 0:
-        return float(S["servo_modulus"]), "setting"
-    cell = 2.0 * R_MAX * (1.0 + 1e-6)
-    grid = {}
-    for k, (pid, pos, rad, is_b) in enumerate(PACK):
-        key = tuple(int(math.floor(pos[j] / cell)) for j in range(3))
-        grid.setdefault(key, []).append(k)
-    acc = [0.0, 0.0, 0.0]
-    for k, (pid, pos, rad, is_b) in enumerate(PACK):
-        key = tuple(int(math.floor(pos[j] / cell)) for j in range(3))
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                for dz in (-1, 0, 1):
-                    for m in grid.get((key[0] + dx, key[1] + dy, key[2] + dz), ()):
-                        if m <= k:
-                            continue
-                        q = PACK[m]
-                        l = [q[1][j] - pos[j] for j in range(3)]
-                        dist = math.sqrt(sum(v * v for v in l))
-                        if dist <= (rad + q[2]) * (1.0 + 1e-6) and dist > 0.0:
-                            for j in range(3):
-                                nj2 = (l[j] / dist) ** 2
-                                acc[j] += dist * dist * (KN * nj2 * nj2 + KT * nj2 * (1.0 - nj2))
-    est = max(acc) / V0
-    floor = KN / (2.0 * R_MAX) / 10.0
-    return max(est, floor), "affine estimate of initial contacts"
-
-
-M_SERVO, M_SOURCE = modulus_estimate()
+O.dt = DT
+M_SERVO, M_SOURCE = SERVO_MODULUS, SERVO_MODULUS_SOURCE
 
 # ------------------------------------------------------------ output files ----
 os.makedirs(RAW, exist_ok=True)
@@ -298,6 +271,7 @@ E_START = [0.0, 0.0, 0.0]      # strain at the start of the stage (strain drive)
 STAGE_IX = 0                   # index into STAGES
 STAGE_ITER0 = 0                # O.iter at which the current stage started
 STAGE_CHECKS = 0
+EZ_BASE = 0.0                  # E_z at the end of the last stress-controlled stage
 N_RECORDED = 0
 END = {"end_reason": None, "end_detail": None}
 ERROR = []
@@ -339,7 +313,7 @@ def set_boundary_velocities():
 
 
 def write_stage_row(row, s, unb, steps, converged):
-    st, phase, tx, ty, tz = row
+    st, phase, tx, ty, tz = row[:5]
     unb_txt = fmt(unb) if math.isfinite(unb) else "1e300"
     F_ST.write(",".join([str(st), phase, fmt(tx), fmt(ty), fmt(tz),
                          fmt(E[0]), fmt(E[1]), fmt(E[2]), fmt(s[0]), fmt(s[1]), fmt(s[2]),
@@ -392,7 +366,7 @@ def check():
 
 
 def _check():
-    global STAGE_IX, STAGE_ITER0, STAGE_CHECKS, N_RECORDED, E_START
+    global STAGE_IX, STAGE_ITER0, STAGE_CHECKS, N_RECORDED, E_START, EZ_BASE
     if END["end_reason"] is not None or ERROR:
         O.pause()
         return
@@ -401,9 +375,10 @@ def _check():
     if not all(math.isfinite(v) for v in s):
         fail("stage %d: non-finite stress %r" % (row[0], s))
     steps = O.iter - STAGE_ITER0
+    axes = (0, 1) if row[5] else (0, 1, 2)   # mixed: sigma_z is an output
     if DRIVE == "stress":
         T = row[2:5]
-        err = max(abs(s[j] - T[j]) for j in range(3))
+        err = max(abs(s[j] - T[j]) for j in axes)
         ok = err <= S["stress_tol"] * P0 and unb <= S["unbalanced_tol"]
     else:
         T = None
@@ -416,6 +391,8 @@ def _check():
             print("stage %d (%s) recorded: s=(%.5g, %.5g, %.5g) E=(%.4g, %.4g, %.4g) steps=%d wall=%.1fs"
                   % (row[0], row[1], s[0], s[1], s[2], E[0], E[1], E[2], steps, time.time() - T_START))
             sys.stdout.flush()
+        if not row[5]:
+            EZ_BASE = E[2]
         STAGE_IX += 1
         STAGE_ITER0 = O.iter
         STAGE_CHECKS = 0
@@ -427,7 +404,7 @@ def _check():
         steps = 0
     elif steps >= S["max_steps_per_stage"]:
         write_stage_row(row, s, unb, steps, False)
-        terr = ("max |sigma - T| = %.3g" % max(abs(s[j] - row[2 + j]) for j in range(3))) if DRIVE == "stress" else ""
+        terr = ("max |sigma - T| = %.3g" % max(abs(s[j] - row[2 + j]) for j in axes)) if DRIVE == "stress" else ""
         unb_txt = ("%.3g" % unb) if math.isfinite(unb) else "undefined (no contact carries force)"
         end_path("stage_not_reached", "stage %d: unbalanced %s, %s after %d steps"
                  % (row[0], unb_txt, terr, steps))
@@ -440,8 +417,11 @@ def _check():
     STAGE_CHECKS += 1
     if DRIVE == "stress":
         T = row[2:5]
-        for j in range(3):
+        axes = (0, 1) if row[5] else (0, 1, 2)
+        for j in axes:
             E[j] += S["servo_gain"] * (T[j] - s[j]) / M_SERVO
+        if row[5]:
+            E[2] = EZ_BASE + row[6]
     else:
         frac = min(1.0, STAGE_CHECKS / float(RAMP_CHECKS))
         for j in range(3):
@@ -477,7 +457,7 @@ end = {
     "wall_s": time.time() - T_START,
     "dt": O.dt,
     "dt_crit": DT_CRIT,
-    "dt_formula": "dt = timestep_factor * 2/sqrt(2*max(kn, 3.5*kt)/m_min)",
+    "dt_formula": "dt = timestep_factor * sqrt(2 m_min / max(kn, 3.5 kt))",
     "m_min": M_MIN,
     "servo_modulus": M_SERVO,
     "servo_modulus_source": M_SOURCE,

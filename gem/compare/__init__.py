@@ -1,0 +1,1 @@
+"""Comparing runs stage by stage: tolerances, scene identity, slip events, metrics."""

@@ -1,0 +1,1 @@
+"""The model every engine shares: scenes, packings, load paths, measures, run directories."""

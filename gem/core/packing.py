@@ -1,0 +1,304 @@
+"""Packings: the regular fcc14 cell, the CSV format (docs/formats.md §1), and its validation.
+
+A packing is positions, radii and roles (boundary particles are driven by the boundary
+strain; internal ones are free). Validation rejects what no engine can run (bad ids,
+radii, coincident centres, gross overlaps) and *reports* what the solvers must know
+about (rattlers: internal spheres too weakly held to be in equilibrium).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError, cKDTree
+
+from gem.core.errors import BadInput
+
+COLUMNS = ["id", "x", "y", "z", "radius", "role"]
+ROLES = ("boundary", "internal")
+# Largest overlap a packing may start with, relative to the smaller radius: generated
+# packings carry ~1e-5; anything near 1e-2 is a gross overlap, not a touching state.
+MAX_INITIAL_OVERLAP = 1e-3
+
+
+@dataclass
+class Packing:
+    pos: np.ndarray  # (N, 3)
+    radius: np.ndarray  # (N,)
+    boundary: np.ndarray  # (N,) bool
+    source: str = ""
+    rattlers: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+
+    def __post_init__(self):
+        # accept lists and other array-likes; shapes are checked here, geometry by validate()
+        self.pos = np.asarray(self.pos, dtype=float).reshape(-1, 3)
+        self.radius = np.asarray(self.radius, dtype=float).reshape(-1)
+        self.boundary = np.asarray(self.boundary, dtype=bool).reshape(-1)
+        n = len(self.radius)
+        if len(self.pos) != n or len(self.boundary) != n:
+            raise BadInput(
+                f"pos ({len(self.pos)}×3), radius ({n}) and boundary ({len(self.boundary)}) "
+                "must describe the same spheres",
+                key="Packing",
+            )
+
+    @property
+    def n(self) -> int:
+        return len(self.radius)
+
+    @property
+    def ids(self) -> np.ndarray:
+        return np.arange(self.n)
+
+    @property
+    def internal(self) -> np.ndarray:
+        return ~self.boundary
+
+
+def contact_pairs(pos, radius, tol: float = 0.0):
+    """Pairs (i<j) with gap <= tol*(ri+rj), and their overlaps ri+rj-|xj-xi| (sorted pairs)."""
+    pos = np.asarray(pos, float)
+    radius = np.asarray(radius, float)
+    if len(radius) < 2:
+        return np.zeros((0, 2), dtype=int), np.zeros(0)
+    tree = cKDTree(pos)
+    pairs = tree.query_pairs(2.0 * radius.max() * (1.0 + tol), output_type="ndarray")
+    if len(pairs) == 0:
+        return np.zeros((0, 2), dtype=int), np.zeros(0)
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    rsum = radius[pairs[:, 0]] + radius[pairs[:, 1]]
+    dist = np.linalg.norm(pos[pairs[:, 1]] - pos[pairs[:, 0]], axis=1)
+    overlap = rsum - dist
+    keep = overlap >= -tol * rsum
+    return pairs[keep], overlap[keep]
+
+
+def cage_margin(normals) -> float:
+    """How well a set of unit contact normals encloses a sphere.
+
+    The distance from the origin to the boundary of the convex hull of the normals,
+    positive when the origin is strictly inside (the normals are in no closed
+    hemisphere, so some strictly positive normal forces balance each other and no
+    translation can move the sphere away from all its neighbours), <= 0 otherwise.
+    Fewer than 4 normals, or coplanar ones, cannot enclose the origin: returns -inf.
+    """
+    normals = np.asarray(normals, float).reshape(-1, 3)
+    if len(normals) < 4:
+        return -math.inf
+    try:
+        hull = ConvexHull(normals)
+    except QhullError:  # coplanar / degenerate: the hull has no interior
+        return -math.inf
+    # Qhull facet equations a·x + b <= 0 inside, |a| = 1, so -b is the origin's distance.
+    return float(np.min(-hull.equations[:, 3]))
+
+
+def find_rattlers(
+    pos, radius, boundary, overlap_tol: float = 1e-9, min_margin: float = -1e-12
+) -> np.ndarray:
+    """Ids of internal spheres that their contacts cannot hold (rattlers), ascending.
+
+    An internal sphere is a rattler when it has fewer than 4 contacts, or when
+    ``cage_margin`` of its unit contact normals (centre -> neighbour) is <= ``min_margin``.
+    The default (just below 0) flags normals in one OPEN hemisphere: then some direction
+    moves the sphere off every neighbour and no contact forces can hold it. Normals in a
+    closed hemisphere (e.g. the fcc14 face spheres, whose corner contacts lie in the face
+    plane) can still be held by friction, so they are not rattlers here; the random
+    packing generator asks for a positive margin (strictly caged) instead. Contacts as in
+    ``contact_pairs(pos, radius, overlap_tol)``; boundary spheres are never rattlers
+    (their motion is prescribed).
+    """
+    pos = np.asarray(pos, float).reshape(-1, 3)
+    boundary = np.asarray(boundary, bool).ravel()
+    pairs, _ = contact_pairs(pos, radius, overlap_tol)
+    start, nbr = neighbour_lists(pairs, len(pos))
+    deg = np.diff(start)
+    cand = np.flatnonzero(~boundary)
+    few = cand[deg[cand] < 4]  # fewer than 4 contacts: no hull needed
+    rest = cand[deg[cand] >= 4]
+    loose = rest[cage_margins(pos, start, nbr, rest) <= min_margin]
+    return np.sort(np.concatenate([few, loose])).astype(np.intp)
+
+
+def neighbour_lists(pairs, n: int):
+    """CSR neighbour lists of a pair list: ``(start, nbr)``, the neighbours of sphere i
+    being ``nbr[start[i]:start[i+1]]``: first those of higher id, then those of lower id,
+    each ascending (the order of ``contact_pairs``' rows)."""
+    pairs = np.asarray(pairs, int).reshape(-1, 2)
+    a = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    b = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    upper = np.concatenate([np.zeros(len(pairs), int), np.ones(len(pairs), int)])
+    order = np.lexsort((b, upper, a))
+    start = np.zeros(n + 1, int)
+    np.cumsum(np.bincount(a, minlength=n), out=start[1:])
+    return start, b[order]
+
+
+def cage_margins(pos, start, nbr, ids) -> np.ndarray:
+    """:func:`cage_margin` of the unit contact normals of each sphere in ``ids``."""
+    out = np.empty(len(ids))
+    for k, i in enumerate(ids):  # one Qhull call per sphere is the irreducible part
+        u = pos[nbr[start[i] : start[i + 1]]] - pos[i]
+        out[k] = cage_margin(u / np.linalg.norm(u, axis=1)[:, None])
+    return out
+
+
+def to_csv_text(p: Packing) -> str:
+    buf = io.StringIO()
+    buf.write(",".join(COLUMNS) + "\n")
+    for i in range(p.n):
+        x, y, z = (float(v) for v in p.pos[i])
+        role = "boundary" if p.boundary[i] else "internal"
+        buf.write(f"{i},{x!r},{y!r},{z!r},{float(p.radius[i])!r},{role}\n")
+    return buf.getvalue()
+
+
+def write_packing(p: Packing, path) -> None:
+    """Write atomically (temp file then rename) in the packing CSV format, repr-exact floats."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(to_csv_text(p))
+    tmp.replace(path)
+
+
+def read_packing(path, *, touch_tol: float = 1e-9) -> Packing:
+    """Read and validate a packing CSV; raises BadInput naming the file, row and value."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput("packing file does not exist", file=path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise BadInput(
+            f"not a UTF-8 text file (byte {exc.start}: {exc.reason}); a packing is a CSV",
+            file=path,
+        ) from None
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    if not lines or [c.strip() for c in lines[0].split(",")] != COLUMNS:
+        raise BadInput(
+            f"header must be {','.join(COLUMNS)}",
+            file=path,
+            key="header",
+            value=lines[0] if lines else "",
+        )
+    ids, pos, rad, bnd = [], [], [], []
+    for lineno, line in enumerate(lines[1:], start=2):
+        cells = [c.strip() for c in line.split(",")]
+        if len(cells) != 6:
+            raise BadInput("expected 6 columns", file=path, key=f"line {lineno}", value=line)
+        try:
+            i = int(cells[0])
+            x, y, z, r = (float(c) for c in cells[1:5])
+        except ValueError:
+            raise BadInput(
+                "id must be an integer and x,y,z,radius numbers",
+                file=path,
+                key=f"line {lineno}",
+                value=line,
+            ) from None
+        if not all(math.isfinite(v) for v in (x, y, z, r)):
+            raise BadInput("non-finite value", file=path, key=f"line {lineno}", value=line)
+        if not r > 0:
+            raise BadInput("radius must be > 0", file=path, key=f"radius of id {i}", value=r)
+        if cells[5] not in ROLES:
+            raise BadInput(
+                "role must be boundary or internal",
+                file=path,
+                key=f"role of id {i}",
+                value=cells[5],
+            )
+        ids.append(i)
+        pos.append((x, y, z))
+        rad.append(r)
+        bnd.append(cells[5] == "boundary")
+    if ids != list(range(len(ids))):
+        raise BadInput("ids must be 0..N-1 in order", file=path, key="id", value=ids[:5])
+    p = Packing(
+        pos=np.array(pos, float).reshape(-1, 3),
+        radius=np.array(rad),
+        boundary=np.array(bnd, bool),
+        source=str(path),
+    )
+    validate(p, path, touch_tol=touch_tol)
+    return p
+
+
+def validate(p: Packing, file=None, *, touch_tol: float = 1e-9) -> None:
+    """Reject unusable packings; fill ``p.rattlers`` with what the solvers must know."""
+    if not (np.isfinite(p.pos).all() and np.isfinite(p.radius).all()):
+        raise BadInput("non-finite position or radius", file=file, key="x,y,z,radius")
+    if not (p.radius > 0).all():
+        i = int(np.flatnonzero(~(p.radius > 0))[0])
+        raise BadInput("radius must be > 0", file=file, key=f"radius of id {i}", value=p.radius[i])
+    if p.boundary.sum() < 4:
+        raise BadInput(
+            "need at least 4 boundary particles (their hull defines the volume)",
+            file=file,
+            key="role",
+            value=int(p.boundary.sum()),
+        )
+    if p.internal.sum() < 1:
+        raise BadInput("need at least 1 internal particle", file=file, key="role", value=0)
+    tree = cKDTree(p.pos)
+    close = tree.query_pairs(1e-12 * float(p.radius.max()), output_type="ndarray")
+    if len(close):
+        i, j = close[0]
+        raise BadInput(
+            "coincident centres", file=file, key=f"ids {i} and {j}", value=p.pos[i].tolist()
+        )
+    pairs, overlap = contact_pairs(p.pos, p.radius, touch_tol)
+    if len(pairs):
+        rel = overlap / np.minimum(p.radius[pairs[:, 0]], p.radius[pairs[:, 1]])
+        k = int(np.argmax(rel))
+        if rel[k] > MAX_INITIAL_OVERLAP:
+            i, j = pairs[k]
+            raise BadInput(
+                f"overlap {rel[k]:.3g} of the smaller radius exceeds {MAX_INITIAL_OVERLAP:g} "
+                "(not a touching state)",
+                file=file,
+                key=f"ids {i} and {j}",
+                value=float(overlap[k]),
+            )
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        ConvexHull(p.pos[p.boundary])
+    except QhullError:
+        raise BadInput(
+            "boundary particles are flat: their convex hull has no volume",
+            file=file,
+            key="role",
+            value="boundary",
+        ) from None
+    p.rattlers = find_rattlers(p.pos, p.radius, p.boundary, touch_tol)
+
+
+def summary(p: Packing, touch_tol: float = 1e-9) -> dict:
+    """Numbers a user wants to see about a packing (also printed by ``gemwb pack``)."""
+    from scipy.spatial import ConvexHull
+
+    pairs, overlap = contact_pairs(p.pos, p.radius, touch_tol)
+    deg = np.bincount(pairs.ravel(), minlength=p.n) if len(pairs) else np.zeros(p.n, int)
+    hull = ConvexHull(p.pos[p.boundary]).volume
+    return {
+        "n": p.n,
+        "n_boundary": int(p.boundary.sum()),
+        "n_internal": int(p.internal.sum()),
+        "n_contacts": int(len(pairs)),
+        "coordination_internal": float(deg[p.internal].mean()),
+        "coordination_all": float(2 * len(pairs) / p.n),
+        "max_overlap_over_r": float(
+            (
+                np.maximum(overlap, 0) / np.minimum(p.radius[pairs[:, 0]], p.radius[pairs[:, 1]])
+            ).max()
+        )
+        if len(pairs)
+        else 0.0,
+        "hull_volume_boundary_centres": float(hull),
+        "rattlers": [int(i) for i in p.rattlers],
+    }

@@ -1,0 +1,257 @@
+"""Turn one engine's equilibrium state into run-directory rows (stages.csv,
+contacts.parquet: docs/formats.md §3).
+
+Every engine (GEM in memory, YADE and LIGGGHTS from their raw outputs) hands over the
+same thing per recorded stage — contact forces, normals, branch vectors, overlaps, the
+boundary strain and the volume — and this module derives stress, invariants and slip
+flags with :mod:`gem.core.measures`. That is the "one implementation" of docs/model.md §6–§9.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from gem.core import measures
+
+CONTACT_COLUMNS = [
+    "stage",
+    "id1",
+    "id2",
+    "fn",
+    "ft",
+    "overlap",
+    "sliding",
+    "nx",
+    "ny",
+    "nz",
+    "fx",
+    "fy",
+    "fz",
+    "lx",
+    "ly",
+    "lz",
+]
+
+STAGE_COLUMNS = [
+    "stage",
+    "phase",
+    "target_sx",
+    "target_sy",
+    "target_sz",
+    "sx",
+    "sy",
+    "sz",
+    "sxy",
+    "syz",
+    "szx",
+    "ex",
+    "ey",
+    "ez",
+    "p",
+    "tau_oct",
+    "stress_ratio",
+    "gamma_oct",
+    "eps_v",
+    "mu_sigma",
+    "n_contacts",
+    "n_sliding",
+    "n_slip_onsets",
+    "converged",
+    "effort",
+    "residual",
+    "wall_s",
+    "volume",
+    "stress_asymmetry",
+]
+
+
+# --- which stages record their contacts (scene key output.contacts) ----------------------
+#
+# 10^4 spheres x 600 stages is ~2e7 contact rows: a run directory cannot hold every stage
+# of every large run. The rule is a string; one function decides per stage, and the run
+# writer (gem.core.rundir.write_run) applies it to every engine's table. Stage rows
+# (stages.csv) are always computed from the full contact state of every stage.
+
+CONTACT_RULES = ("auto", "all", "slip", "none", "every:K")
+AUTO_ALL_BELOW = 1000  # "auto": every stage below this many spheres, slip stages above
+
+
+def contact_rule_error(rule) -> str | None:
+    """Why ``rule`` is not a valid ``output.contacts`` value (None if it is)."""
+    if rule in ("auto", "all", "slip", "none"):
+        return None
+    if isinstance(rule, str) and rule.startswith("every:"):
+        k = rule[len("every:") :]
+        if k.isdigit() and int(k) >= 1:
+            return None
+    return "must be one of auto, all, slip, none, every:K (K an integer >= 1)"
+
+
+def resolve_contact_rule(rule: str, n_spheres: int) -> str:
+    """The concrete rule "auto" stands for: "all" below AUTO_ALL_BELOW spheres, else "slip"."""
+    if rule == "auto":
+        return "all" if n_spheres < AUTO_ALL_BELOW else "slip"
+    return rule
+
+
+def records_contacts(rule: str, stage: int, n_slip_onsets: int, n_spheres: int) -> bool:
+    """Does a stage record its contacts under ``rule`` (scene key ``output.contacts``)?
+
+    - ``all``: every stage; ``none``: no stage;
+    - ``every:K``: stages whose number is a multiple of K (stage numbers count from 1
+      over the whole path, consolidation included);
+    - ``slip``: stages with at least one slip event (a contact sliding now that was
+      sticking at the previous stage) -- every contact's onset stage is then recorded,
+      so onsets read from the file are exact; sliding sets exist only at those stages;
+    - ``auto``: ``all`` below AUTO_ALL_BELOW spheres, ``slip`` otherwise.
+    """
+    rule = resolve_contact_rule(rule, n_spheres)
+    if rule == "all":
+        return True
+    if rule == "none":
+        return False
+    if rule == "slip":
+        return n_slip_onsets > 0
+    if rule.startswith("every:"):
+        return stage % int(rule[len("every:") :]) == 0
+    raise ValueError(f"unknown contact recording rule {rule!r}")
+
+
+def recorded_stage_mask(rule: str, stages: pd.DataFrame, n_spheres: int) -> np.ndarray:
+    """``records_contacts`` for every row of a stages table (columns stage, n_slip_onsets)."""
+    st = stages["stage"].to_numpy(int)
+    ons = (
+        stages["n_slip_onsets"].to_numpy(int)
+        if "n_slip_onsets" in stages
+        else np.zeros(len(st), int)
+    )
+    return np.array(
+        [records_contacts(rule, int(s), int(o), n_spheres) for s, o in zip(st, ons)], bool
+    )
+
+
+def contact_table(
+    stage: int,
+    id1,
+    id2,
+    force,
+    normal,
+    branch,
+    overlap,
+    friction_deg: float,
+    eps: float = measures.SLIP_EPS,
+) -> pd.DataFrame:
+    """Contacts of one stage; ``force`` is the force exerted by id1 on id2, ``normal`` id1→id2."""
+    return pd.DataFrame(
+        contact_columns(stage, id1, id2, force, normal, branch, overlap, friction_deg, eps)
+    )
+
+
+def contact_columns(
+    stage: int,
+    id1,
+    id2,
+    force,
+    normal,
+    branch,
+    overlap,
+    friction_deg: float,
+    eps: float = measures.SLIP_EPS,
+) -> dict:
+    """:func:`contact_table` as a dict of arrays (to collect stages and build one frame)."""
+    f = np.asarray(force, float).reshape(-1, 3)
+    n = np.asarray(normal, float).reshape(-1, 3)
+    l = np.asarray(branch, float).reshape(-1, 3)
+    fn = np.einsum("ci,ci->c", f, n)
+    ft = np.linalg.norm(f - fn[:, None] * n, axis=1)
+    return dict(
+        {
+            "stage": np.full(len(f), stage, dtype=int),
+            "id1": np.asarray(id1, int),
+            "id2": np.asarray(id2, int),
+            "fn": fn,
+            "ft": ft,
+            "overlap": np.asarray(overlap, float),
+            "sliding": measures.is_sliding(fn, ft, friction_deg, eps).astype(int),
+            "nx": n[:, 0],
+            "ny": n[:, 1],
+            "nz": n[:, 2],
+            "fx": f[:, 0],
+            "fy": f[:, 1],
+            "fz": f[:, 2],
+            "lx": l[:, 0],
+            "ly": l[:, 1],
+            "lz": l[:, 2],
+        }
+    )
+
+
+def sliding_keys(contacts) -> set:
+    """(id1, id2) of the sliding contacts of a contact table or :func:`contact_columns` dict."""
+    s = np.asarray(contacts["sliding"]) == 1
+    return set(
+        zip(np.asarray(contacts["id1"])[s].tolist(), np.asarray(contacts["id2"])[s].tolist())
+    )
+
+
+def stage_row(
+    *,
+    stage: int,
+    phase: str,
+    targets,
+    contacts: pd.DataFrame,
+    strain,
+    volume: float,
+    previous_sliding: set,
+    converged: bool,
+    effort_name: str,
+    effort: int,
+    residual: float,
+    wall_s: float,
+) -> dict:
+    """One stages.csv row from a stage's contact table or :func:`contact_columns` dict
+    (stress recomputed from contacts).
+
+    ``effort_name`` is ``iterations`` (GEM) or ``steps`` (DEM): the column "effort" of
+    :data:`STAGE_COLUMNS` takes that name in the file.
+    """
+    column = lambda *k: np.column_stack([np.asarray(contacts[c], float) for c in k])  # noqa: E731
+    sigma = measures.love_weber_stress(column("fx", "fy", "fz"), column("lx", "ly", "lz"), volume)
+    sym = measures.symmetric_part(sigma)
+    sx, sy, sz = sym[0, 0], sym[1, 1], sym[2, 2]
+    sxy, syz, szx = sym[0, 1], sym[1, 2], sym[2, 0]
+    ex, ey, ez = (float(v) for v in strain)
+    now = sliding_keys(contacts)
+    p = float(measures.mean_stress(sx, sy, sz))
+    return {
+        "stage": stage,
+        "phase": phase,
+        "target_sx": float(targets[0]),
+        "target_sy": float(targets[1]),
+        "target_sz": float(targets[2]),
+        "sx": sx,
+        "sy": sy,
+        "sz": sz,
+        "sxy": sxy,
+        "syz": syz,
+        "szx": szx,
+        "ex": ex,
+        "ey": ey,
+        "ez": ez,
+        "p": p,
+        "tau_oct": float(measures.tau_oct(sx, sy, sz, sxy, syz, szx)),
+        "stress_ratio": float(measures.stress_ratio(sx, sy, sz, sxy, syz, szx)) if p > 0 else 0.0,
+        "gamma_oct": float(measures.gamma_oct(ex, ey, ez)),
+        "eps_v": float(measures.eps_v(ex, ey, ez)),
+        "mu_sigma": float(measures.mu_sigma(sx, sy, sz)),
+        "n_contacts": int((np.asarray(contacts["fn"]) > 0).sum()),
+        "n_sliding": len(now),
+        "n_slip_onsets": len(now - previous_sliding),
+        "converged": int(bool(converged)),
+        effort_name: int(effort),
+        "residual": float(residual),
+        "wall_s": float(wall_s),
+        "volume": float(volume),
+        "stress_asymmetry": measures.stress_asymmetry(sigma),
+    }, now

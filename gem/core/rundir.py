@@ -1,0 +1,272 @@
+"""The one run-directory writer and reader (docs/formats.md §3).
+
+A run directory holds ``stages.csv``, ``contacts.parquet``, ``meta.json`` and, for DEM
+engines, the engine's script and raw log. The contacts table is Parquet (zstd, float64 and
+int64 columns: full precision at a fraction of the gzipped CSV's size and read time); run
+directories written before it hold ``contacts.csv.gz`` (repr-exact CSV) and are read as
+well. Which stages record their contacts is the scene's ``output.contacts`` rule
+(:func:`gem.core.records.records_contacts`), applied here for every engine.
+
+A run directory is written into a temporary sibling and renamed into place, so an
+interrupted or failed run leaves nothing half-written, and the writer refuses to write a
+NaN or infinity anywhere (loss of stability is recorded in ``meta.json``, never as
+garbage numbers).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from gem.core.records import (
+    CONTACT_COLUMNS,
+    STAGE_COLUMNS,
+    recorded_stage_mask,
+    resolve_contact_rule,
+)
+
+FLOAT_FORMAT = "%.17g"  # repr-exact: slip tests and stress recomputation from files match memory
+# Columns allowed to be empty (undefined, not NaN-as-number): see measures.mu_sigma.
+MAY_BE_EMPTY = {"mu_sigma"}
+CONTACTS_FILE = "contacts.parquet"
+LEGACY_CONTACTS_FILE = "contacts.csv.gz"  # run directories written before Parquet
+INT_CONTACT_COLUMNS = ("stage", "id1", "id2", "sliding")
+
+
+@dataclass
+class Run:
+    path: Path | None  # the run directory; None for a run kept in memory (gem.run)
+    stages: pd.DataFrame
+    contacts: pd.DataFrame
+    meta: dict
+    packing_data: object = None  # the Packing, when the run was made from one in memory
+
+    @property
+    def engine(self) -> str:
+        return self.meta.get("engine", "?")
+
+    def packing(self):
+        """The packing the run started from (a :class:`gem.core.packing.Packing`)."""
+        if self.packing_data is not None:
+            return self.packing_data
+        from gem.core.errors import BadInput
+        from gem.core.packing import read_packing
+
+        resolved = ((self.meta.get("scene") or {}).get("packing") or {}).get("resolved_path")
+        if self.path is not None and (Path(self.path) / "packing.csv").is_file():
+            resolved = str(Path(self.path) / "packing.csv")  # the copy the run carries
+        if resolved and Path(resolved).is_file():
+            self.packing_data = read_packing(resolved)
+            return self.packing_data
+        raise BadInput("the run's packing file is gone", file=resolved, key="meta.scene.packing")
+
+
+def stage_columns(stages: pd.DataFrame) -> list[str]:
+    effort = "iterations" if "iterations" in stages.columns else "steps"
+    cols = [effort if c == "effort" else c for c in STAGE_COLUMNS]
+    return cols + [c for c in stages.columns if c not in cols]
+
+
+def _check_finite(df: pd.DataFrame, what: str) -> None:
+    for col in df.columns:
+        if col in MAY_BE_EMPTY or not pd.api.types.is_numeric_dtype(df[col]):
+            continue
+        vals = df[col].to_numpy(dtype=float)
+        bad = ~np.isfinite(vals)
+        if bad.any():
+            raise ValueError(
+                f"refusing to write non-finite {what}.{col} at row {int(np.flatnonzero(bad)[0])}"
+            )
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def _finite_json(o):
+    if isinstance(o, float) and not math.isfinite(o):
+        raise ValueError("refusing to write a non-finite number into meta.json")
+    if isinstance(o, dict):
+        for v in o.values():
+            _finite_json(v)
+    if isinstance(o, (list, tuple)):
+        for v in o:
+            _finite_json(v)
+
+
+RUN_MARKERS = ("meta.json", "stages.csv")  # files every run directory has
+
+
+def is_run_dir(path) -> bool:
+    """True for a directory that a run wrote (the only kind ``write_run`` may replace)."""
+    path = Path(path)
+    return path.is_dir() and all((path / name).is_file() for name in RUN_MARKERS)
+
+
+def select_contacts(stages: pd.DataFrame, contacts: pd.DataFrame, meta: dict):
+    """Keep the contacts of the stages the scene's ``output.contacts`` rule records.
+
+    The rule and the sphere count come from ``meta`` (``scene.output.contacts``,
+    ``n_spheres``, both written by every engine); without them everything is kept.
+    Returns (contacts, the ``contacts_recorded`` entry for meta.json or None).
+    """
+    rule = (meta.get("scene") or {}).get("output", {}).get("contacts")
+    n_spheres = meta.get("n_spheres")
+    if rule is None or n_spheres is None:
+        return contacts, None
+    mask = recorded_stage_mask(rule, stages, int(n_spheres)) if len(stages) else np.zeros(0, bool)
+    kept = stages["stage"].to_numpy(int)[mask] if len(stages) else np.zeros(0, int)
+    if len(contacts) and not mask.all():
+        contacts = contacts[np.isin(contacts["stage"].to_numpy(int), kept)]
+    info = {
+        "rule": rule,
+        "resolved": resolve_contact_rule(rule, int(n_spheres)),
+        "n_stages": int(len(kept)),
+        "all_stages": bool(mask.all()),
+    }
+    return contacts, info
+
+
+def write_contacts(contacts: pd.DataFrame, path) -> None:
+    """The contacts table as Parquet: int64 ids/flags, float64 values, zstd, no index.
+
+    Same data, same bytes (no timestamps in Parquet metadata), so regression diffs of
+    identical runs stay quiet.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    cols = {}
+    for c in CONTACT_COLUMNS:
+        dtype = np.int64 if c in INT_CONTACT_COLUMNS else np.float64
+        cols[c] = pa.array(np.asarray(contacts[c].to_numpy(), dtype=dtype))
+    floats = [c for c in CONTACT_COLUMNS if c not in INT_CONTACT_COLUMNS]
+    # float64 mantissas barely compress as they are; split into byte streams (exponent
+    # bytes together) they do: random141's GEM contacts 12.3 MB instead of 18.2 MB
+    # (csv.gz: 19.0 MB). Dictionaries only for the repetitive integer columns.
+    pq.write_table(
+        pa.table(cols),
+        path,
+        compression="zstd",
+        use_dictionary=list(INT_CONTACT_COLUMNS),
+        use_byte_stream_split=floats,
+    )
+
+
+def read_contacts(path) -> pd.DataFrame:
+    """The contacts table of a run directory: ``contacts.parquet``, else the older
+    ``contacts.csv.gz``; the same columns and dtypes either way."""
+    path = Path(path)
+    if (path / CONTACTS_FILE).is_file():
+        import pyarrow.parquet as pq
+
+        return pq.read_table(path / CONTACTS_FILE).to_pandas()
+    return pd.read_csv(path / LEGACY_CONTACTS_FILE)
+
+
+def contacts_file(path) -> Path | None:
+    """The contacts file a run directory holds (Parquet or the older CSV), or None."""
+    for name in (CONTACTS_FILE, LEGACY_CONTACTS_FILE):
+        if (Path(path) / name).is_file():
+            return Path(path) / name
+    return None
+
+
+def write_run(
+    out_dir, stages: pd.DataFrame, contacts: pd.DataFrame, meta: dict, files: dict | None = None
+) -> Path:
+    """Write a complete run directory atomically; ``files`` maps names to Paths or text/bytes.
+    An existing ``out_dir`` is replaced only if it is a run directory (:func:`is_run_dir`);
+    whether replacing is wanted at all is the caller's decision (``gemwb run --overwrite``)."""
+    out_dir = Path(out_dir).resolve()
+    if out_dir.exists() and not is_run_dir(out_dir):
+        from gem.core.errors import BadInput
+
+        raise BadInput("exists and is not a run directory: not replaced", file=out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    stages = (
+        stages[stage_columns(stages)]
+        if len(stages)
+        else pd.DataFrame(columns=stage_columns(stages))
+    )
+    contacts = contacts[CONTACT_COLUMNS] if len(contacts) else pd.DataFrame(columns=CONTACT_COLUMNS)
+    contacts, recording = select_contacts(stages, contacts, meta)
+    if recording is not None:
+        meta = dict(meta, contacts_recorded=recording)
+    _check_finite(stages, "stages")
+    _check_finite(contacts, "contacts")
+    meta_json = json.loads(json.dumps(meta, default=_json_default))
+    _finite_json(meta_json)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        stages.to_csv(tmp / "stages.csv", index=False, float_format=FLOAT_FORMAT, na_rep="")
+        write_contacts(contacts, tmp / CONTACTS_FILE)
+        (tmp / "meta.json").write_text(json.dumps(meta_json, indent=2, sort_keys=True) + "\n")
+        for name, content in (files or {}).items():
+            target = tmp / name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            if isinstance(content, Path):
+                if content.is_dir():
+                    shutil.copytree(content, target)
+                else:
+                    shutil.copyfile(content, target)
+            elif isinstance(content, bytes):
+                target.write_bytes(content)
+            else:
+                target.write_text(content)
+        os.chmod(tmp, 0o755)
+        if out_dir.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old.", dir=out_dir.parent))
+            os.rename(out_dir, old / "x")
+            os.rename(tmp, out_dir)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def recorded_stages(run: Run) -> set | None:
+    """Stages whose contacts the run recorded, or None when it recorded every stage
+    (runs written before ``output.contacts`` existed recorded every stage)."""
+    rec = run.meta.get("contacts_recorded")
+    if not rec or rec.get("all_stages", True):
+        return None
+    mask = recorded_stage_mask(rec["rule"], run.stages, int(run.meta["n_spheres"]))
+    return set(run.stages["stage"].to_numpy(int)[mask].tolist())
+
+
+def read_run(path) -> Run:
+    """Read a run directory back as DataFrames (``stages``, ``contacts``) and a dict (``meta``)."""
+    from gem.core.errors import BadInput
+
+    path = Path(path)
+    for name in ("stages.csv", "meta.json"):
+        if not (path / name).is_file():
+            raise BadInput(f"not a run directory: {name} missing", file=path)
+    if contacts_file(path) is None:
+        raise BadInput(
+            f"not a run directory: {CONTACTS_FILE} (or {LEGACY_CONTACTS_FILE}) missing", file=path
+        )
+    stages = pd.read_csv(path / "stages.csv")
+    contacts = read_contacts(path)
+    meta = json.loads((path / "meta.json").read_text())
+    return Run(path=path, stages=stages, contacts=contacts, meta=meta)

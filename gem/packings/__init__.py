@@ -1,0 +1,1 @@
+"""Packing generators: regular lattices and the random generator with its jamming DEM."""

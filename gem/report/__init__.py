@@ -1,0 +1,1 @@
+"""Figures (the paper's included) and markdown reports."""

@@ -1,0 +1,492 @@
+"""Equilibrium of one stage (paper eq. 9): the physics half of the Newton split.
+
+From the last equilibrium, find the free DOFs and the three boundary strains such that
+every free DOF is balanced and σ_kk = target_k on the stress-controlled axes (a
+"mixed" stage prescribes ε_z instead; docs/model.md, "Load paths"). Within a stage the
+tangential forces are updated from the *total* stage increment (elastic predictor,
+Coulomb corrector), so the result does not depend on the iteration history, and the
+tangent is the consistent one.
+
+:class:`StageProblem` supplies residual and Jacobian to :func:`gem.solver.newton.solve`;
+:func:`solve_stage` adds what is not Newton: the candidate list, extended until no
+contact closes outside it, and the snap-through test.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gem.solver import assembly, kinematics, newton
+from gem.solver.linear import LinearSolver
+from gem.solver.settings import Settings
+
+
+@dataclass
+class Model:
+    """The scene as arrays, fixed for the whole path (coordinates about the boundary centre)."""
+
+    radius: np.ndarray  # (N,)
+    boundary: np.ndarray  # (N,) bool
+    ref_pos: np.ndarray  # (N,3) reference centres about the boundary centre
+    volume0: float  # hull volume of the boundary centres
+    law: kinematics.ContactLaw
+    p_scale: float  # stress scale of the residual (p0)
+
+    @property
+    def n(self) -> int:
+        return len(self.radius)
+
+
+@dataclass
+class Equilibrium:
+    """A converged state: positions, boundary strain and the contact history."""
+
+    pos: np.ndarray  # (N,3) current centres (about the boundary centre)
+    u: np.ndarray  # (N,3) displacement from the reference: kept apart from pos so that
+    # overlaps never come from differences of nearly equal distances (eps·|du|, not eps·d)
+    strain: np.ndarray  # (3,)
+    pairs: np.ndarray  # (m,2) candidate pairs (i<j)
+    ft: np.ndarray  # (m,3) tangential force on id2 by id1
+    normal: np.ndarray  # (m,3)
+    dissipation: float = 0.0  # cumulative frictional work
+    work: float = 0.0  # cumulative work done on the boundary
+    Q: np.ndarray = field(default_factory=lambda: np.zeros(3))  # boundary virial at this state
+    contacts: kinematics.ContactState | None = None
+
+
+@dataclass
+class StageResult:
+    converged: bool
+    iterations: int
+    residual: float
+    reason: str = ""
+    equilibrium: Equilibrium | None = None
+    jump_ratio: float = 0.0  # |converged − predicted strain increment| / |predicted|
+    history: list = field(default_factory=list)
+    last_state: object = None  # the last Newton state (a failed stage: where it gave up)
+
+
+@dataclass
+class Timing:
+    """Totals over a run for meta["timing"] (seconds and counts)."""
+
+    evaluate_s: float = 0.0
+    assemble_s: float = 0.0
+    iterations: int = 0
+
+
+class Workspace:
+    """What a path keeps between stages: the unknowns' map, the linear solver, the timing,
+    and the scatter pattern of the last candidate list (rebuilt only when the list changes)."""
+
+    def __init__(self, dofs: assembly.DofMap, linear: LinearSolver, make_dofs=None):
+        self.dofs, self.linear, self.timing = dofs, linear, Timing()
+        self._make_dofs = make_dofs  # frozen (N,) bool -> DofMap
+        self.frozen: np.ndarray | None = None  # detached spheres (outside the unknowns)
+        self._pairs: np.ndarray | None = None
+        self._pattern: assembly.ReducedPattern | None = None
+        self.patterns_built = 0
+        self._candidates: np.ndarray | None = None
+        self._u_built: np.ndarray | None = None
+        self.candidate_builds = 0
+
+    def candidates(self, model: Model, settings: Settings, eq: Equilibrium) -> np.ndarray:
+        """The candidate list, rebuilt only when a sphere has moved far enough since the last
+        build that a pair outside it could touch (a Verlet list): an outside pair had a gap
+        of at least margin·(ri + rj) ≥ 2·margin·r_min then, and closes by at most twice the
+        largest displacement. Pairs in the list that do not touch carry no force and no
+        history, so keeping them changes nothing."""
+        if self._candidates is None or not self.still_complete(model, settings, eq.u):
+            self._candidates = candidate_pairs(eq.pos, model.radius, settings.candidate_margin)
+            self._u_built = eq.u.copy()
+            self.candidate_builds += 1
+        return self._candidates
+
+    def still_complete(self, model: Model, settings: Settings, u: np.ndarray) -> bool:
+        """No pair outside the candidate list can be touching at displacements ``u``."""
+        if self._u_built is None:
+            return False
+        skin = (settings.candidate_margin - model.law.touch_tol) * model.radius.min()
+        moved = np.max(np.abs(u - self._u_built)) * np.sqrt(3.0) if len(u) else 0.0
+        return bool(moved < 0.9 * skin)
+
+    def set_frozen(self, frozen: np.ndarray) -> None:
+        """New set of spheres held outside the unknowns: new map, pattern and factorisation."""
+        self.dofs = self._make_dofs(frozen)
+        self.frozen = np.asarray(frozen, bool).copy()
+        self._pairs = self._pattern = None
+        self.linear.key = None
+
+    def extend(self, pairs: np.ndarray) -> None:
+        """Pairs found touching outside the list join it (the list stays valid)."""
+        self._candidates = pairs
+
+    def pattern(self, pairs: np.ndarray) -> assembly.ReducedPattern:
+        if self._pairs is None or not np.array_equal(self._pairs, pairs):
+            self._pattern = assembly.ReducedPattern(self.dofs, pairs)
+            self._pairs = pairs
+            self.patterns_built += 1
+            self._pattern.serial = self.patterns_built
+        return self._pattern
+
+
+def candidate_pairs(pos, radius, margin):
+    from gem.core.packing import contact_pairs
+
+    pairs, _ = contact_pairs(pos, radius, margin)
+    return pairs
+
+
+def touching_pairs(pos, radius, touch_tol):
+    """Pairs touching or overlapping in a converged configuration (new-contact check)."""
+    return candidate_pairs(pos, radius, touch_tol)
+
+
+def pair_keys(pairs: np.ndarray, n: int) -> np.ndarray:
+    return pairs[:, 0].astype(np.int64) * n + pairs[:, 1]
+
+
+def carry_history(old: Equilibrium, pairs: np.ndarray, n: int):
+    """Tangential force and normal of the new candidate list, from the old one by pair key."""
+    ft = np.zeros((len(pairs), 3))
+    branch = old.pos[pairs[:, 1]] - old.pos[pairs[:, 0]]
+    normal = branch / np.linalg.norm(branch, axis=1)[:, None]
+    if len(old.pairs) and len(pairs):
+        old_key = pair_keys(old.pairs, n)
+        new_key = pair_keys(pairs, n)
+        order = np.argsort(old_key)
+        loc = np.searchsorted(old_key[order], new_key)
+        loc = np.minimum(loc, len(old_key) - 1)
+        hit = old_key[order][loc] == new_key
+        ft[hit] = old.ft[order][loc[hit]]
+        normal[hit] = old.normal[order][loc[hit]]
+    return ft, normal
+
+
+def weights(model: Model, strain, small: bool):
+    """W_k with σ_kk = Q_k / W_k, and dW_k/dε_j."""
+    if small:
+        return np.full(3, model.volume0), np.zeros((3, 3))
+    one = 1.0 - strain
+    W = model.volume0 * np.array([one[1] * one[2], one[0] * one[2], one[0] * one[1]])
+    dW = -model.volume0 * np.array(
+        [[0.0, one[2], one[1]], [one[2], 0.0, one[0]], [one[1], one[0], 0.0]]
+    )
+    return W, dW
+
+
+@dataclass
+class StageState:
+    """One evaluation of the stage residual at z."""
+
+    pos: np.ndarray
+    u: np.ndarray
+    strain: np.ndarray
+    contacts: kinematics.ContactState
+    fc: np.ndarray  # (m,12) contact generalised forces
+    Q: np.ndarray  # boundary virial
+    residual: np.ndarray  # [R; G]
+    norm: float
+    pairs: np.ndarray  # the candidate list evaluated
+
+
+class StageProblem:
+    """Residual and Jacobian of one stage on a fixed candidate list (for newton.solve).
+
+    Unknowns z = [free DOFs; ε]. Residual [R; G]: R the reduced generalised forces of the
+    free DOFs, G_k = Q_k − target_k W_k(ε) for a stress-controlled axis, ε_k − target_ε_k
+    for a strain-controlled one (scaled by the volume so the rows are commensurate).
+    """
+
+    def __init__(
+        self,
+        model: Model,
+        settings: Settings,
+        ws: Workspace,
+        eq: Equilibrium,
+        pairs: np.ndarray,
+        target: np.ndarray,
+        strain_control: np.ndarray | None = None,
+        target_strain: np.ndarray | None = None,
+    ):
+        self.model, self.settings, self.dofs, self.eq = model, settings, ws.dofs, eq
+        self.pairs, self.target, self.linear, self.timing = pairs, target, ws.linear, ws.timing
+        self.ft_old, self.n_old = carry_history(eq, pairs, model.n)
+        self.pattern = ws.pattern(pairs)
+        self.bidx = np.flatnonzero(model.boundary)
+        self.arm = model.ref_pos[self.bidx]  # (X_b − c), c = 0
+        self.strain_control = (
+            np.zeros(3, bool) if strain_control is None else np.asarray(strain_control, bool)
+        )
+        self.target_strain = np.zeros(3) if target_strain is None else target_strain
+        self.r_min = model.radius.min()
+        # contacts of detached spheres carry nothing while they are detached: the sphere is
+        # out of the model until it rejoins (path.py), so the rest stays in exact balance
+        frozen = ws.frozen
+        self.silent = frozen[pairs].any(axis=1) if frozen is not None and frozen.any() else None
+
+    def initial_guess(self) -> np.ndarray:
+        z = np.zeros(self.dofs.size)
+        z[self.dofs.n_free :] = np.where(self.strain_control, self.target_strain, self.eq.strain)
+        return z
+
+    def evaluate(self, z) -> StageState:
+        t = time.perf_counter()
+        model, eq, n, nf = self.model, self.eq, self.model.n, self.dofs.n_free
+        q = np.zeros(6 * n)
+        q[self.dofs.free] = z[:nf]
+        q = q.reshape(n, 6)
+        strain = z[nf:]
+        disp = q[:, :3].copy()
+        theta = q[:, 3:].copy()
+        # boundary: u_b = −E (X_b − c) exactly (docs/model.md, "Boundary kinematics")
+        disp[self.bidx] = -(strain - eq.strain) * self.arm
+        u = eq.u + disp
+        u[self.bidx] = -strain * self.arm
+        pos = model.ref_pos + u
+        st = kinematics.evaluate(
+            model.law,
+            self.pairs,
+            model.radius,
+            model.ref_pos,
+            u,
+            disp,
+            theta,
+            self.ft_old,
+            self.n_old,
+            small=self.settings.small,
+            rotations=self.dofs.rotations,
+        )
+        if self.silent is not None and self.silent.any():
+            m = self.silent
+            st.fn[m] = 0.0
+            st.ft[m] = 0.0
+            st.slip[m] = 0.0
+            st.D[m] = 0.0
+            st.geo[m] = 0.0
+            st.active[m] = False
+            st.sliding[m] = False
+        fc = assembly.contact_forces(st, self.dofs.rotations)
+        reduced = self.pattern.vector(fc)
+        R = reduced[:nf]
+        Q = -reduced[nf:]
+        W, _ = weights(model, strain, self.settings.small)
+        G = np.where(
+            self.strain_control,
+            (strain - self.target_strain) * model.volume0 * model.p_scale,
+            Q - self.target * W,
+        )
+        loaded = st.fn > 0
+        fscale = (
+            np.mean(np.linalg.norm(st.force[loaded], axis=1))
+            if loaded.any()
+            else model.law.kn * model.radius.min() * 1e-12
+        )
+        force_res = np.max(np.abs(R)) / fscale if len(R) else 0.0
+        stressed = ~self.strain_control
+        stress_res = (
+            np.max(np.abs(Q / W - self.target)[stressed]) / model.p_scale if stressed.any() else 0.0
+        )
+        self.timing.evaluate_s += time.perf_counter() - t
+        return StageState(
+            pos,
+            u,
+            strain,
+            st,
+            fc,
+            Q,
+            np.concatenate([R, G]),
+            max(force_res, stress_res),
+            self.pairs,
+        )
+
+    def jacobian(self, z, state: StageState):
+        """d[R; G]/dz: −TᵀKT on the free rows; TᵀKT − target·dW/dε on the stress rows."""
+        t = time.perf_counter()
+        nf = self.dofs.n_free
+        Kc = assembly.contact_stiffness(state.contacts, self.dofs.rotations)
+        _, dW = weights(self.model, state.strain, self.settings.small)
+        block = -self.target[:, None] * dW
+        values = self.pattern.values(Kc, block)
+        if self.strain_control.any():
+            # a strain-controlled row is ε_k − target (scaled): zero it, unit diagonal
+            controlled = nf + np.flatnonzero(self.strain_control)
+            values[np.isin(self.pattern.rows, controlled)] = 0.0
+            scaled = np.zeros((3, 3))
+            scaled[self.strain_control, self.strain_control] = (
+                self.model.volume0 * self.model.p_scale
+            )
+            values[-9:] += scaled.ravel()
+        J = self.pattern.dense(values) if self.linear.dense else self.pattern.sparse(values)
+        self.timing.assemble_s += time.perf_counter() - t
+        return J
+
+    def tangent_key(self, state: StageState) -> bytes:
+        """Same candidate list (pattern) and same stick/slip/open status of every contact."""
+        cs = state.contacts
+        status = cs.active.astype(np.int8) + 2 * cs.sliding.astype(np.int8)
+        return b"%d:" % self.pattern.serial + status.tobytes() + self.strain_control.tobytes()
+
+    def limit_step(self, z, dz):
+        # keep one iteration from throwing a sphere across the cell
+        nf = self.dofs.n_free
+        step = np.max(np.abs(dz[:nf])) if nf else 0.0
+        if step > 0.25 * self.r_min:
+            dz = dz * (0.25 * self.r_min / step)
+        return dz
+
+    def stop_reason(self, z, state: StageState) -> str:
+        limit = self.settings.max_strain_increment
+        if np.max(np.abs(state.strain - self.eq.strain)) > limit:
+            return f"strain jump above {limit:g}"
+        return ""
+
+
+MAX_CANDIDATE_EXTENSIONS = 50
+
+
+def solve_stage(
+    model: Model,
+    settings: Settings,
+    ws: Workspace,
+    eq: Equilibrium,
+    target: np.ndarray,
+    *,
+    strain_control: np.ndarray | None = None,
+    target_strain: np.ndarray | None = None,
+) -> StageResult:
+    """Newton–Raphson from ``eq`` to the equilibrium with normal stresses ``target``.
+
+    The candidate list (pairs within ``candidate_margin`` at the start) is extended by every
+    contact found closed in the converged state outside it, and the stage is solved again
+    on the extended list, until no contact is missing: the forces returned always belong
+    to the returned list (the list only grows, so this ends; a bound gives a clear reason).
+    """
+    n = model.n
+    pairs = ws.candidates(model, settings, eq)
+    opts = newton.NewtonSettings(
+        settings.tolerance,
+        settings.max_iterations,
+        reuse_factor=settings.reuse_factor,
+        deadline=settings.deadline,
+    )
+    iterations = 0
+    for _extension in range(MAX_CANDIDATE_EXTENSIONS + 1):
+        prob = StageProblem(model, settings, ws, eq, pairs, target, strain_control, target_strain)
+        res = newton.solve(prob, prob.initial_guess(), opts, ws.linear)
+        iterations += res.iterations
+        ws.timing.iterations += res.iterations
+        if not res.converged:
+            return StageResult(
+                False,
+                iterations,
+                float(res.residual) if np.isfinite(res.residual) else 1e300,
+                res.reason,
+                history=res.history,
+                last_state=res.state,
+            )
+        st: StageState = res.state
+        nf = ws.dofs.n_free
+        # the tangent's strain increment from eq (with a prescribed strain's jump, if any)
+        step = res.first_step[nf:] if res.first_step is not None else np.zeros(3)
+        predicted = prob.initial_guess()[nf:] + step - eq.strain
+        jump = np.max(np.abs(st.strain - eq.strain - predicted))
+        # scale: the tangent's prediction, floored by the secant estimate (relative stress
+        # step × current strain) so that a step the tangent predicts as ~0 is not a "snap"
+        W0, _ = weights(model, eq.strain, settings.small)
+        secant = np.max(np.abs(target - eq.Q / W0)) / model.p_scale * np.max(np.abs(eq.strain))
+        jump_ratio = jump / max(np.max(np.abs(predicted)), secant, 1e-300)
+        if jump_ratio > settings.jump_factor:
+            # the equilibrium found is not the continuation of the last one: a snap-through
+            # (past a limit point under stress control), i.e. no quasi-static path to it
+            return StageResult(
+                False,
+                iterations,
+                float(res.residual),
+                f"equilibrium jump: strain off the tangent prediction by {jump:.3g} "
+                f"({jump_ratio:.3g}x)",
+                jump_ratio=jump_ratio,
+                history=res.history,
+                last_state=res.state,
+            )
+        if settings.small or ws.still_complete(model, settings, st.u):
+            break
+        # contacts closing between spheres that were not candidates: extend and redo
+        fresh = touching_pairs(st.pos, model.radius, model.law.touch_tol)
+        missing = ~np.isin(pair_keys(fresh, n), pair_keys(pairs, n))
+        if not missing.any():
+            break
+        pairs = np.unique(np.vstack([pairs, fresh[missing]]), axis=0)
+        ws.extend(pairs)
+    else:
+        return StageResult(
+            False,
+            iterations,
+            float(res.residual),
+            f"contacts kept closing outside the candidate list after "
+            f"{MAX_CANDIDATE_EXTENSIONS} extensions",
+        )
+    cs = st.contacts
+    work = eq.work + float(np.sum(0.5 * (eq.Q + st.Q) * (st.strain - eq.strain)))
+    # plastic work of the Coulomb corrector: |ft| times the slip it removed
+    diss = eq.dissipation + float(np.sum(model.law.mu * cs.fn * cs.slip))
+    new = Equilibrium(
+        pos=st.pos,
+        u=st.u,
+        strain=st.strain.copy(),
+        pairs=pairs,
+        ft=cs.ft.copy(),
+        normal=cs.normal.copy(),
+        dissipation=diss,
+        work=work,
+        Q=st.Q.copy(),
+        contacts=cs,
+    )
+    return StageResult(
+        True, iterations, float(res.residual), "", new, float(jump_ratio), res.history
+    )
+
+
+def stress_strain_tangent(model: Model, settings: Settings, ws: Workspace, eq: Equilibrium):
+    """The 3×3 tangent dσ/dε of the assembly at an equilibrium, with the internal DOFs
+    condensed out (Schur complement), for its own contact statuses and for all contacts
+    sticking (the elastic one). Returns (smallest eigenvalue of the symmetric part of each,
+    in stress units). Under stress control the path has a limit point (a peak) where the
+    first one reaches zero. Also returns, for systems up to 3000 internal unknowns, the
+    smallest eigenvalue of the symmetric part of the internal stiffness (negative: the
+    internal DOFs alone are unstable — a bifurcation, not visible in the 3×3 tangent)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    nf = ws.dofs.n_free
+    pattern = assembly.ReducedPattern(ws.dofs, eq.pairs)
+    W, dW = weights(model, eq.strain, settings.small)
+    target = eq.Q / W
+    cs = eq.contacts
+    out = []
+    internal_min = None
+    for elastic in (False, True):
+        state = cs
+        if elastic:
+            n = cs.normal
+            P = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
+            D = model.law.kn * n[:, :, None] * n[:, None, :] + model.law.kt * P
+            D[~cs.active] = 0.0
+            state = kinematics.ContactState(**{**cs.__dict__, "D": D})
+        Kc = assembly.contact_stiffness(state, ws.dofs.rotations)
+        J = pattern.sparse(pattern.values(Kc, -target[:, None] * dW)).tocsc()
+        Jff, Jfs, Jsf, Jss = J[:nf, :nf], J[:nf, nf:], J[nf:, :nf], J[nf:, nf:].toarray()
+        if not elastic and 0 < nf <= 3000:
+            Kff = -Jff.toarray()
+            internal_min = float(np.linalg.eigvalsh(0.5 * (Kff + Kff.T)).min())
+        try:
+            X = spla.splu(Jff.tocsc()).solve(Jfs.toarray()) if nf else np.zeros((0, 3))
+        except RuntimeError:  # singular internal stiffness: a mechanism
+            out.append(0.0)
+            continue
+        S = (Jss - (sp.csr_matrix(Jsf) @ X)) / W[:, None]
+        out.append(float(np.linalg.eigvalsh(0.5 * (S + S.T)).min()))
+    return out[0], out[1], internal_min

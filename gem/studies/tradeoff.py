@@ -1,0 +1,415 @@
+"""Speed against accuracy (docs/model.md §11, issue 7): sweep the settings users trade,
+measure both.
+
+For one scene: a converged reference (GEM, increment/8, tolerance 1e-12, and the check
+that it is converged: GEM at increment/4 must differ from it far less than the smallest
+error reported), then one-at-a-time sweeps around each engine's defaults —
+GEM: stress increment ×4 … ×1/8, Newton tolerance 1e-4 … 1e-12, small vs updated geometry;
+YADE / LIGGGHTS: damping, timestep factor, settling (unbalanced-force) tolerance, servo
+gain, density scaling. Each run's error against the reference — γoct and εv at equal
+target stress (interpolated in σz on the shear path, so runs with other increments
+compare), RMS and max relative to the reference's max; the stress ratio of the first
+slip; the end of path — and its cost (wall time, median of repeats; steps/iterations).
+
+Every setting is one task of the Dask sweep layer (gem.studies.sweep: a LocalCluster of
+``--workers`` processes, or ``--scheduler ADDRESS``); results are cached by a hash of
+(resolved scene, engine, engine version) in ``DIR/cache``: re-running only runs what
+changed. ``python -m gem.studies.tradeoff [SCENES...] [--engines ...] [-o DIR]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENES = ROOT / "reference_runs" / "scenes"
+OUT = ROOT / "reports" / "tradeoff"
+LEVELS = (0.10, 0.01, 0.001)
+ERROR = "gamma_oct_rel_max"  # the headline error metric
+
+
+@dataclass(frozen=True)
+class Setting:
+    engine: str
+    knob: str  # what is varied ("default" for the engine's defaults)
+    value: str
+    overrides: tuple
+
+
+def _fmt(v):
+    return repr(v) if isinstance(v, float) else str(v).lower() if isinstance(v, bool) else str(v)
+
+
+def sweeps(scene, engines) -> list[Setting]:
+    inc = scene.data["loading"]["increment"]
+    max_st = scene.data["loading"]["max_stages"]
+    out = []
+    if "gem" in engines:
+        for f in (4.0, 2.0, 1.0, 0.5, 0.25, 0.125):
+            out.append(
+                Setting(
+                    "gem",
+                    "increment",
+                    f"×{f:g}",
+                    (
+                        f"loading.increment={inc * f!r}",
+                        f"loading.max_stages={max(1, int(round(max_st / f)))}",
+                    ),
+                )
+            )
+        for tol in (1e-4, 1e-6, 1e-8, 1e-12):
+            out.append(Setting("gem", "tolerance", f"{tol:g}", (f"gem.tolerance={tol!r}",)))
+        out.append(Setting("gem", "geometry", "small", ("gem.geometry=small",)))
+    for e in [e for e in engines if e != "gem"]:
+        d = scene.data[e]
+        out.append(Setting(e, "default", "default", ()))
+        variants = {
+            "damping": [0.2, 0.5, 0.95] if e == "yade" else None,
+            "timestep_factor": [0.05, 0.1, 0.4],
+            "unbalanced_tol": [1e-2, 1e-3, 1e-5, 1e-6],
+            "servo_gain": [0.2, 1.0],
+            "density_scaling": [not d["density_scaling"]],
+        }
+        for knob, values in variants.items():
+            if values is None or knob not in d:
+                continue
+            for v in values:
+                if v != d[knob]:
+                    out.append(Setting(e, knob, _fmt(v), (f"{e}.{knob}={_fmt(v)}",)))
+    return out
+
+
+REFERENCE_FACTOR = 16
+
+
+def reference_setting(scene) -> Setting:
+    """GEM at 1/16 of the scene's increment and tolerance 1e-12: half the finest sweep step."""
+    inc = scene.data["loading"]["increment"]
+    max_st = scene.data["loading"]["max_stages"]
+    f = REFERENCE_FACTOR
+    return Setting(
+        "gem",
+        "reference",
+        f"×1/{f}, tol 1e-12",
+        (
+            f"loading.increment={inc / f!r}",
+            f"loading.max_stages={max_st * f}",
+            "gem.tolerance=1e-12",
+        ),
+    )
+
+
+def points(scene_path, base_overrides, settings, repeats: int) -> list:
+    """One sweep point per setting (GEM settings timed ``repeats`` times, the reference
+    and DEM runs once); no run directory is kept (the summary holds the stages)."""
+    from gem.studies.sweep import Point
+
+    return [
+        Point(
+            str(Path(scene_path).resolve()),
+            tuple(base_overrides) + tuple(s.overrides),
+            s.engine,
+            None,
+            repeats if s.engine == "gem" and s.knob != "reference" else 1,
+        )
+        for s in settings
+    ]
+
+
+def with_setting(rec: dict, setting: Setting) -> dict:
+    """A point's summary labelled with its setting (knob, value, the setting's overrides)."""
+    return {
+        **rec,
+        "knob": setting.knob,
+        "value": setting.value,
+        "overrides": list(setting.overrides),
+    }
+
+
+def _shear(stages: dict) -> pd.DataFrame:
+    df = pd.DataFrame(stages)
+    return df[df["phase"] == "shear"] if len(df) else df
+
+
+def errors(rec: dict, ref: dict) -> dict:
+    """Errors of one run against the reference, at equal target σz on the shear path."""
+    out = {}
+    if rec.get("status") != "ok":
+        return {"error_note": rec.get("status", "?")}
+    a, b = _shear(rec["stages"]), _shear(ref["stages"])
+    if len(a) == 0 or len(b) == 0:
+        return {
+            "error_note": f"no shear stage reached ({rec.get('end_reason')}): "
+            "never reaches the reference"
+        }
+    lo, hi = (
+        max(a["target_sz"].min(), b["target_sz"].min()),
+        min(a["target_sz"].max(), b["target_sz"].max()),
+    )
+    grid = b[(b["target_sz"] >= lo) & (b["target_sz"] <= hi)]
+    if len(grid) == 0:
+        # e.g. a coarse increment whose only shear stage lies beyond the reference's end
+        return {"error_note": "no reference stage within this run's stress range"}
+    for q in ("gamma_oct", "eps_v"):
+        ra = np.interp(grid["target_sz"], a["target_sz"], a[q])
+        d = ra - grid[q].to_numpy()
+        scale = max(np.abs(b[q]).max(), 1e-300)
+        out[f"{q}_rel_rms"] = float(np.sqrt(np.mean(d**2)) / scale)
+        out[f"{q}_rel_max"] = float(np.abs(d).max() / scale)
+
+    def first_slip(df):
+        s = df[df["n_sliding"] > 0]
+        return float(s["stress_ratio"].iloc[0]) if len(s) else math.nan
+
+    fa, fb = first_slip(a), first_slip(b)
+    out["first_slip_ratio_rel"] = (
+        abs(fa - fb) / fb if np.isfinite(fa) and np.isfinite(fb) else math.nan
+    )
+    ea, eb = float(a["stress_ratio"].iloc[-1]), float(b["stress_ratio"].iloc[-1])
+    out["end_ratio_rel"] = abs(ea - eb) / eb
+    out["compared_to_sz"] = float(hi)
+    return out
+
+
+def pareto(df: pd.DataFrame) -> pd.DataFrame:
+    d = df.dropna(subset=[ERROR]).sort_values("wall_s")
+    keep, best = [], math.inf
+    for i, r in d.iterrows():
+        if r[ERROR] < best:
+            keep.append(i)
+            best = r[ERROR]
+    return d.loc[keep]
+
+
+def analyse(
+    scene_name: str, recs: list[dict], ref: dict, out: Path
+) -> tuple[pd.DataFrame, list[str]]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = []
+    for r in recs:
+        row = {
+            k: r.get(k)
+            for k in (
+                "engine",
+                "knob",
+                "value",
+                "status",
+                "end_reason",
+                "wall_s",
+                "effort",
+                "effort_name",
+                "cached",
+            )
+        }
+        row.update(errors(r, ref))
+        row["scene"] = scene_name
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    # converged? the two finest GEM runs (×1/8 and the ×1/16 reference) must differ far less
+    # than the errors the table reports for every other setting
+    finest = df[(df["engine"] == "gem") & (df["knob"] == "increment") & (df["value"] == "×0.125")]
+    conv = float(finest[ERROR].iloc[0]) if len(finest) else math.nan
+    others = df.drop(finest.index)[ERROR].dropna()
+    others = others[others > 0]
+    smallest = float(others.min()) if len(others) else math.nan
+    verdict = (
+        "converged: well below"
+        if conv < 0.2 * smallest
+        else "NOT well below: errors near this size are within the reference's own uncertainty"
+    )
+    notes = [
+        f"reference: GEM, increment ×1/{REFERENCE_FACTOR}, tolerance 1e-12 "
+        f"({ref['wall_s']:.1f} s). Converged check: "
+        f"GEM ×1/8 differs from it by {ERROR} = {conv:.2e}; "
+        f"the smallest error of any other setting is "
+        f"{smallest:.2e} ({verdict}). GEM's error falls about linearly with the increment "
+        "(the Coulomb corrector is backward Euler), so the reference itself is uncertain "
+        "by about the ×1/8 difference."
+    ]
+    fig, ax = plt.subplots(figsize=(6.4, 4.8))
+    colours = {"gem": "k", "yade": "tab:blue", "liggghts": "tab:red"}
+    for e, g in df.groupby("engine"):
+        g = g.dropna(subset=[ERROR])
+        g = g[g[ERROR] > 0]
+        if not len(g):
+            continue
+        ax.loglog(g["wall_s"], g[ERROR], "o", color=colours.get(e, "grey"), label=e, alpha=0.7)
+        p = pareto(g)
+        ax.loglog(p["wall_s"], p[ERROR], "-", color=colours.get(e, "grey"), lw=1)
+    for lev in LEVELS:
+        ax.axhline(lev, color="0.8", lw=0.8, ls=":")
+    ax.set_xlabel("wall time per run [s] (median of repeats)")
+    ax.set_ylabel("max relative error of γoct (paper's definition) at equal σz")
+    ax.set_title(f"{scene_name}: speed against accuracy (frontier per engine)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / f"pareto_{scene_name}.png", dpi=120)
+    plt.close(fig)
+    return df, notes
+
+
+def cheapest(df: pd.DataFrame) -> pd.DataFrame:
+    rows = []
+    for e, g in df.groupby("engine"):
+        for lev in LEVELS:
+            ok = g[g[ERROR] <= lev].sort_values("wall_s")
+            rows.append(
+                {
+                    "scene": g["scene"].iloc[0],
+                    "engine": e,
+                    "error ≤": lev,
+                    "cheapest setting": f"{ok['knob'].iloc[0]} = {ok['value'].iloc[0]}"
+                    if len(ok)
+                    else "never reached",
+                    "wall s": float(ok["wall_s"].iloc[0]) if len(ok) else math.nan,
+                    "error": float(ok[ERROR].iloc[0]) if len(ok) else math.nan,
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+SCENE_SET = [
+    ("fcc14_mu-1", "fcc14.toml", ("loading.mu_sigma=-1.0",)),
+    ("fcc14_mu+1", "fcc14.toml", ("loading.mu_sigma=1.0",)),
+    ("random141", "random141.toml", ()),
+]
+
+
+def main(argv=None) -> int:
+    from gem.report.markdown import md_table
+    from gem.core.scene import load_scene
+    from gem.studies.sweep import client_for, failures, run_points
+
+    ap = argparse.ArgumentParser(prog="gemwb tradeoff")
+    ap.add_argument(
+        "scenes", nargs="*", help="scene TOMLs (default: fcc14 μσ=−1, +1 and random141)"
+    )
+    ap.add_argument("--engines", default="gem,yade,liggghts")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("-o", "--output", default=str(OUT))
+    from gem.studies.sweep import add_cluster_arguments
+
+    add_cluster_arguments(ap)
+    ap.add_argument(
+        "--repeats", type=int, default=3, help="timing repeats for GEM runs (DEM runs once)"
+    )
+    args = ap.parse_args(argv)
+    engines = [e for e in args.engines.split(",") if e]
+    cases = (
+        [(Path(s).stem, s, tuple(args.set)) for s in args.scenes]
+        if args.scenes
+        else [(n, str(SCENES / f), ov) for n, f, ov in SCENE_SET]
+    )
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = out / "cache"
+    tables, cheap, notes_all, versions = [], [], [], {}
+    with client_for(args.workers, args.scheduler) as client:
+        for name, path, base in cases:
+            scene = load_scene(path, list(base))
+            todo = [reference_setting(scene)] + sweeps(scene, engines)
+            t0 = time.perf_counter()
+            pts = points(path, base, todo, args.repeats)
+            recs = [
+                with_setting(r, s)
+                for s, r in zip(todo, run_points(pts, client=client, cache_dir=cache))
+            ]
+            for s, r in zip(todo, recs):
+                versions.setdefault(s.engine, r.get("version", "?"))
+                print(
+                    f"{name:>12} {s.engine:<8} {s.knob:>16} = {s.value:<16} {r['wall_s']:7.1f} s "
+                    f"{'(cached) ' if r.get('cached') else ''}{r.get('status')}",
+                    flush=True,
+                )
+            for line in failures(pts, recs):
+                print(f"  failed: {line}", flush=True)
+            if recs[0]["status"] != "ok":
+                print(f"{name}: the reference run failed; no errors can be computed", flush=True)
+                continue
+            df, notes = analyse(name, recs[1:], recs[0], out)
+            tables.append(df)
+            cheap.append(cheapest(df))
+            notes_all += [
+                f"**{name}**: " + n + f" Sweep wall time {time.perf_counter() - t0:.0f} s."
+                for n in notes
+            ]
+    if not tables:
+        return 1
+    df = pd.concat(tables, ignore_index=True)
+    df.to_csv(out / "runs.csv", index=False, float_format="%.6g")
+    ch = pd.concat(cheap, ignore_index=True)
+    ratios = []
+    for (scene_name, lev), g in ch.groupby(["scene", "error ≤"]):
+        gem_t = g[g["engine"] == "gem"]["wall s"]
+        dem_t = g[g["engine"] != "gem"]["wall s"].dropna()
+        if len(gem_t) and np.isfinite(gem_t.iloc[0]) and len(dem_t):
+            ratios.append(
+                {
+                    "scene": scene_name,
+                    "error ≤": lev,
+                    "GEM wall s": gem_t.iloc[0],
+                    "fastest DEM wall s": dem_t.min(),
+                    "GEM : DEM": gem_t.iloc[0] / dem_t.min(),
+                }
+            )
+    lines = [
+        "# Speed against accuracy",
+        "",
+        f"Error metric: `{ERROR}` — max over the shear path of |γoct − γoct,ref| "
+        "at equal target σz "
+        "(interpolated), relative to the reference's max γoct (the paper's γoct). Engines: "
+        + ", ".join(f"{e} {versions.get(e, '?')}" for e in engines)
+        + ".",
+        "",
+    ] + [f"- {n}" for n in notes_all]
+    for name, *_ in cases:
+        lines += ["", f"![{name}](pareto_{name}.png)"]
+    lines += ["", "## Cheapest setting per error level", "", md_table(ch), ""]
+    if ratios:
+        lines += ["## GEM : fastest DEM at equal error", "", md_table(pd.DataFrame(ratios)), ""]
+    lines += [
+        "## Every run",
+        "",
+        "`runs.csv` (tidy; cached by scene/settings/engine-version hash in `cache/`).",
+        "",
+        md_table(
+            # reindex, not [...]: a column no run produced (error_note when every run
+            # converged) is shown empty instead of raising KeyError
+            df.reindex(
+                columns=[
+                    "scene",
+                    "engine",
+                    "knob",
+                    "value",
+                    "end_reason",
+                    "wall_s",
+                    "effort",
+                    ERROR,
+                    "eps_v_rel_max",
+                    "first_slip_ratio_rel",
+                    "end_ratio_rel",
+                    "error_note",
+                ]
+            )
+            .astype(object)
+            .fillna("—")
+        ),
+    ]
+    (out / "README.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {out / 'README.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

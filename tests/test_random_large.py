@@ -1,0 +1,152 @@
+"""Large random packings with a one-layer boundary shell (``gemwb pack random --n N``).
+
+The generator (gem.packings.random.generate_large) draws N diameters uniform in
+[0.4, 0.8], places them by RSA, jams them with the small DEM between rigid walls, cages
+or removes the internal rattlers and deflates the contacts to a mean overlap of 1e-5 r.
+Boundary = the spheres whose gap to the bounding box of the jammed packing (of the
+sphere surfaces) is below d_min, decided before deflation; deflation then moves each
+centre by at most stats["deflation_max_move"], and spheres it brings within d_min of the
+box join the shell. Internal rattlers that six rounds of caging could not repair are
+pinned (made boundary: prescribed, no equilibrium asked of them), at most 0.5 % of the
+spheres. So in the file every internal sphere is at least d_min from the box (exactly),
+and every boundary sphere but the pinned ones less than d_min + 2 x move (the sphere
+and the box face each move; one layer up to that).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+
+from conftest import ROOT
+from gem.core.packing import contact_pairs, find_rattlers, read_packing
+from gem.packings import random as rp
+
+D_MIN, D_MAX = 0.4, 0.8
+PACKINGS = ROOT / "reference_runs" / "packings"
+MOVE_BOUND = 0.025  # cm (6 % of d_min): deflation relaxes the jamming overlaps (mean 1e-3 d);
+# measured deflation_max_move 0.0072 (n = 250, seed 7), 0.0096 (1000), 0.021 (10^4, seed 1)
+
+
+@pytest.fixture(scope="module")
+def small():
+    return rp.generate_large(250, seed=7)
+
+
+def _fmt(a):
+    return "\n".join("%.17g" % v for v in np.asarray(a, float).ravel())
+
+
+def _box_gap(pos, radius):
+    """Gap of each sphere to the nearest face of the packing's bounding box."""
+    lo = (pos - radius[:, None]).min(axis=0)
+    hi = (pos + radius[:, None]).max(axis=0)
+    return np.minimum(pos - radius[:, None] - lo, hi - pos - radius[:, None]).min(axis=1)
+
+
+def check_packing(pos, radius, boundary, label, move=MOVE_BOUND, pinned=None):
+    """The properties every generated packing must have (see the module docstring)."""
+    internal = ~boundary
+    # contacts: small positive overlaps, no gross ones
+    pairs, ov = contact_pairs(pos, radius, 0.0)
+    rmin = np.minimum(radius[pairs[:, 0]], radius[pairs[:, 1]])
+    assert ov.min() > 0 and (ov / rmin).max() < 1e-4, label
+    assert 0.5e-5 < ov.mean() / radius.mean() < 2e-5, label
+    # coordination: every internal sphere has >= 4 contacts, the mean is that of a
+    # frictional jammed packing (isostatic frictionless 6, frictional 4..6)
+    deg = np.bincount(pairs.ravel(), minlength=len(radius))
+    assert deg[internal].min() >= 4, label
+    assert 5.0 < deg[internal].mean() < 6.5, label
+    # no internal rattlers (gem.core.packing.find_rattlers, the rule every engine uses)
+    assert len(find_rattlers(pos, radius, boundary, 0.0)) == 0, label
+    # one-layer shell: boundary spheres are within d_min of the box, internal ones are
+    # not (exact), up to the deflation's moves (the sphere and the box face: 2 x move)
+    gap = _box_gap(pos, radius)
+    far = np.flatnonzero(boundary & (gap >= D_MIN + 2 * move))  # pinned rattlers only
+    assert len(far) <= 0.005 * len(radius), label
+    if pinned is not None:
+        assert set(far.tolist()) <= set(pinned), label
+    assert gap[internal].min() >= D_MIN, label
+    # the shell encloses the core: internal centres inside the boundary centres' hull
+    hull = ConvexHull(pos[boundary])
+    assert np.all(pos[internal] @ hull.equations[:, :3].T + hull.equations[:, 3] < 0), label
+    # diameters within the drawn range
+    assert 2 * radius.min() >= D_MIN and 2 * radius.max() <= D_MAX, label
+
+
+def test_small_packing_properties(small):
+    """N = 250, seed 7: the checks of check_packing; porosity in the hull of the boundary
+    centres 0.33..0.42 (random141: 0.375); at most 2 % of the drawn spheres removed."""
+    st = small["stats"]
+    assert st["deflation_max_move"] < MOVE_BOUND
+    check_packing(
+        small["pos"],
+        small["radius"],
+        small["boundary"],
+        "n=250",
+        st["deflation_max_move"],
+        st["pinned"],
+    )
+    assert 0.33 < st["porosity_hull"] < 0.42
+    assert st["n_removed"] <= 0.02 * 250 and st["n"] == 250 - st["n_removed"]
+    assert st["n_rattlers"] == 0 and st["internal_inside_boundary_hull"]
+
+
+def test_deterministic_per_seed(small):
+    """Same seed: byte-identical %.17g text; another seed: a different packing."""
+    again = rp.generate_large(250, seed=7)
+    for key in ("pos", "radius", "boundary"):
+        assert _fmt(again[key]) == _fmt(small[key]), key
+    other = rp.generate_large(250, seed=8)
+    assert _fmt(other["radius"]) != _fmt(small["radius"])
+
+
+def test_drawn_diameters_kept_except_caged(small):
+    """Radii are the seed's first draw, 0.5*default_rng(seed).uniform(0.4, 0.8, N), for
+    every sphere that was neither caged (resized) nor removed."""
+    st = small["stats"]
+    drawn = 0.5 * np.random.default_rng(7).uniform(D_MIN, D_MAX, size=250)
+    kept = np.delete(drawn, st["removed"])
+    same = small["radius"] == kept
+    assert np.sum(~same) == st["n_resized"]
+    assert st["n_resized"] <= 0.2 * 250
+
+
+@pytest.mark.parametrize("name", ["random1k", "random10k"])
+def test_committed_packings(name):
+    """The committed random1k / random10k packings pass check_packing; at 10^4 most
+    spheres are internal (> 70 %)."""
+    path = PACKINGS / f"{name}.csv"
+    if not path.exists():
+        pytest.skip(f"{path} not generated yet")
+    p = read_packing(path)
+    check_packing(p.pos, p.radius, p.boundary, name)
+    assert len(p.rattlers) == 0
+    if name == "random10k":
+        assert p.internal.mean() > 0.7
+
+
+@pytest.mark.slow
+def test_cli_reproduces_random1k(tmp_path):
+    """gemwb pack random --n 1000 --seed 1 reproduces the committed random1k.csv."""
+    committed = PACKINGS / "random1k.csv"
+    out = tmp_path / "r.csv"
+    r = subprocess.run(
+        [sys.executable, "-m", "gem", "pack", "random", "--n", "1000", "-o", str(out)],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr
+    assert out.read_bytes() == committed.read_bytes()
+
+
+def test_cli_needs_n(capsys):
+    from gem.cli import main
+
+    assert main(["pack", "random", "-o", "/nonexistent/x.csv"]) == 2
+    err = capsys.readouterr().err
+    assert "--n" in err and len(err.strip().splitlines()) == 1

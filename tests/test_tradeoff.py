@@ -1,0 +1,30 @@
+"""``gemwb tradeoff`` end to end on a tiny scene (issue 11, defect 1).
+
+Problem: the trade-off sweep of a 7-sphere cage (one internal sphere between six
+boundary spheres, 4 shear stages) on GEM only. Every setting converges, so no run
+carries an ``error_note``; before the fix the README table selected that column
+anyway and the command died with ``KeyError: "['error_note'] not in index"``.
+Answer: exit 0, runs.csv with one row per setting and a README whose run table has an
+empty note column rendered as "—".
+"""
+
+from __future__ import annotations
+
+import pandas as pd
+
+from conftest import rotated_octahedron, write_scene
+from gem.cli import main
+
+
+def test_tradeoff_gem_only_all_settings_converge(tmp_path):
+    scene = write_scene(tmp_path, rotated_octahedron(), max_stages=4, increment=0.05)
+    out = tmp_path / "tradeoff"
+    rc = main(["tradeoff", str(scene), "--engines", "gem", "-o", str(out), "--workers", "2"])
+    assert rc == 0
+    runs = pd.read_csv(out / "runs.csv")
+    assert set(runs["engine"]) == {"gem"}
+    assert (runs["status"] == "ok").all()
+    assert len(runs) == 11  # 6 increments, 4 tolerances, small geometry
+    readme = (out / "README.md").read_text()
+    assert "## Every run" in readme and "error_note" in readme
+    assert "nan" not in readme.lower().replace("nanosec", "")
