@@ -505,14 +505,6 @@ def packing_stats(
     n = len(radius)
     pairs, ov = contact_pairs(pos, radius, tol)
     deg = np.bincount(pairs.ravel(), minlength=n)
-    l = pos[pairs[:, 1]] - pos[pairs[:, 0]]
-    dist = np.linalg.norm(l, axis=1)
-    nrm = l / dist[:, None]
-    f = kn * np.maximum(ov, 0.0)[:, None] * nrm  # force of A on B: pushes B along +n
-    hull_vol = ConvexHull(pos[boundary]).volume
-    sigma = np.einsum("ci,cj->ij", f, l) / hull_vol  # docs/model.md §6 Love–Weber
-    p_ov = np.trace(sigma) / 3.0
-    rmin_pair = np.minimum(radius[pairs[:, 0]], radius[pairs[:, 1]])
     internal = ~boundary
     rat = find_rattlers(pos, radius, boundary, tol)
     margins = []
@@ -522,32 +514,49 @@ def packing_stats(
         margins.append(
             cage_margin(u / np.linalg.norm(u, axis=1)[:, None]) if len(nb) else -math.inf
         )
+    return {
+        **_contact_stats(pos, radius, boundary, pairs, ov, deg, kn, p0, rat),
+        "shell_core_rule": SHELL_CORE_RULE,
+        "min_cage_margin_internal": float(min(margins)),
+        "porosity_hull": float(_porosity_in_hull(pos, radius, pos[boundary])),
+        "porosity_definition": "1 - solid fraction inside the convex hull of the boundary "
+        "centres (midpoint grid quadrature, 48^3 over the bounding box, error ~1e-3)",
+    }
+
+
+def _contact_stats(pos, radius, boundary, pairs, ov, deg, kn, p0, rattlers) -> dict:
+    """The stats both generators report from the contact list: counts, coordination,
+    overlaps and the stress they carry (docs/model.md §6 Love–Weber), near misses, the
+    shell check and the rattlers."""
+    n = len(radius)
+    internal = ~boundary
+    branch = pos[pairs[:, 1]] - pos[pairs[:, 0]]
+    nrm = branch / np.linalg.norm(branch, axis=1)[:, None]
+    f = kn * np.maximum(ov, 0.0)[:, None] * nrm  # force of A on B: pushes B along +n
+    hull_vol = ConvexHull(pos[boundary]).volume
+    sigma = np.einsum("ci,cj->ij", f, branch) / hull_vol
+    p_ov = np.trace(sigma) / 3.0
+    rmin_pair = np.minimum(radius[pairs[:, 0]], radius[pairs[:, 1]])
     # near misses: gaps so small that an engine's own distance arithmetic might call them
     # contacts (the packing reader counts gaps <= 1e-9 (ri+rj) as touching)
-    near, ovn = contact_pairs(pos, radius, 1e-6)
-    n_near_gaps = int(np.sum(ovn <= 0))
+    _, ovn = contact_pairs(pos, radius, 1e-6)
     # internal spheres must be inside the shell: inside the hull of the boundary centres
     inside = Delaunay(pos[boundary]).find_simplex(pos[internal]) >= 0
     return {
         "n": int(n),
         "n_internal": int(internal.sum()),
         "n_boundary": int(boundary.sum()),
-        "shell_core_rule": SHELL_CORE_RULE,
         "n_contacts": int(len(pairs)),
         "n_contacts_internal_internal": int(np.sum(internal[pairs[:, 0]] & internal[pairs[:, 1]])),
         "n_contacts_internal_boundary": int(np.sum(internal[pairs[:, 0]] ^ internal[pairs[:, 1]])),
         "coordination_internal": float(deg[internal].mean()),
         "coordination_internal_min": int(deg[internal].min()),
         "coordination_all": float(2.0 * len(pairs) / n),
-        "min_cage_margin_internal": float(min(margins)),
-        "porosity_hull": float(_porosity_in_hull(pos, radius, pos[boundary])),
-        "porosity_definition": "1 - solid fraction inside the convex hull of the boundary "
-        "centres (midpoint grid quadrature, 48^3 over the bounding box, error ~1e-3)",
         "hull_volume": float(hull_vol),
         "max_overlap_over_rmin": float(np.max(ov / rmin_pair)) if len(ov) else 0.0,
         "min_overlap_over_rmin": float(np.min(ov / rmin_pair)) if len(ov) else 0.0,
         "mean_overlap_over_rmean": float(np.mean(ov) / radius.mean()) if len(ov) else 0.0,
-        "n_near_gaps": n_near_gaps,
+        "n_near_gaps": int(np.sum(ovn <= 0)),
         "overlap_stress_p": float(p_ov),
         "overlap_stress_fraction": float(abs(p_ov) / p0),
         "overlap_stress_max_abs_component_fraction": float(np.max(np.abs(sigma)) / p0),
@@ -555,8 +564,8 @@ def packing_stats(
         "p0": p0,
         "internal_inside_boundary_hull": bool(inside.all()),
         "rattler_rule": RATTLER_RULE,
-        "n_rattlers": int(len(rat)),
-        "rattlers": [int(i) for i in rat],
+        "n_rattlers": int(len(rattlers)),
+        "rattlers": [int(i) for i in rattlers],
     }
 
 
@@ -889,48 +898,17 @@ def packing_stats_fast(pos, radius, boundary, kn: float = 1000.0, p0: float = 2.
     start, nbr = neighbour_lists(pairs, n)
     deg = np.diff(start)
     internal = ~boundary
-    branch = pos[pairs[:, 1]] - pos[pairs[:, 0]]
-    nrm = branch / np.linalg.norm(branch, axis=1)[:, None]
-    f = kn * np.maximum(ov, 0.0)[:, None] * nrm
-    hull_vol = ConvexHull(pos[boundary]).volume
-    sigma = np.einsum("ci,cj->ij", f, branch) / hull_vol
-    p_ov = np.trace(sigma) / 3.0
-    rmin_pair = np.minimum(radius[pairs[:, 0]], radius[pairs[:, 1]])
     ids = np.flatnonzero(internal & (deg >= 4))
     margins = cage_margins(pos, start, nbr, ids)
     min_margin = float(margins.min()) if (deg[internal] >= 4).all() else -math.inf
     rat = find_rattlers(pos, radius, boundary, 0.0)
-    near, ovn = contact_pairs(pos, radius, 1e-6)
-    inside = Delaunay(pos[boundary]).find_simplex(pos[internal]) >= 0
     n_grid = int(min(160, max(48, round(48 * (n / 141) ** (1 / 3) / 2))))
     return {
-        "n": int(n),
-        "n_internal": int(internal.sum()),
-        "n_boundary": int(boundary.sum()),
-        "n_contacts": int(len(pairs)),
-        "n_contacts_internal_internal": int(np.sum(internal[pairs[:, 0]] & internal[pairs[:, 1]])),
-        "n_contacts_internal_boundary": int(np.sum(internal[pairs[:, 0]] ^ internal[pairs[:, 1]])),
-        "coordination_internal": float(deg[internal].mean()),
-        "coordination_internal_min": int(deg[internal].min()),
-        "coordination_all": float(2.0 * len(pairs) / n),
+        **_contact_stats(pos, radius, boundary, pairs, ov, deg, kn, p0, rat),
         "min_cage_margin_internal": min_margin,
         "porosity_hull": float(_porosity_in_hull(pos, radius, pos[boundary], n_grid)),
         "porosity_definition": (
             f"1 - solid fraction inside the convex hull of the boundary centres "
             f"(midpoint grid quadrature, {n_grid}^3 over the bounding box)"
         ),
-        "hull_volume": float(hull_vol),
-        "max_overlap_over_rmin": float(np.max(ov / rmin_pair)) if len(ov) else 0.0,
-        "min_overlap_over_rmin": float(np.min(ov / rmin_pair)) if len(ov) else 0.0,
-        "mean_overlap_over_rmean": float(np.mean(ov) / radius.mean()) if len(ov) else 0.0,
-        "n_near_gaps": int(np.sum(ovn <= 0)),
-        "overlap_stress_p": float(p_ov),
-        "overlap_stress_fraction": float(abs(p_ov) / p0),
-        "overlap_stress_max_abs_component_fraction": float(np.max(np.abs(sigma)) / p0),
-        "kn": kn,
-        "p0": p0,
-        "internal_inside_boundary_hull": bool(inside.all()),
-        "rattler_rule": RATTLER_RULE,
-        "n_rattlers": int(len(rat)),
-        "rattlers": [int(i) for i in rat],
     }
