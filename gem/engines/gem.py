@@ -14,12 +14,10 @@ from gem import __version__ as WORKBENCH_VERSION
 from gem.core import records
 from gem.engines import base_meta, now_iso
 from gem.core.errors import EngineError
-from gem.core.loadpath import stage_targets
-from gem.core.measures import spring_energy
+from gem.core.loadpath import boundary_centre, stage_targets
+from gem.core.measures import friction_coefficient, hull_volume, spring_energy
 from gem.core.packing import read_packing
 from gem.core.rundir import write_run
-from gem.core.measures import friction_coefficient, hull_volume
-from gem.core.loadpath import boundary_centre
 from gem.solver import kinematics
 from gem.solver.path import StageTarget, run_path
 from gem.solver.settings import Settings
