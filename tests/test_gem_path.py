@@ -35,8 +35,36 @@ def test_targets_p_and_mu_sigma_held(fcc14_scene, mu):
     assert_allclose(mu_sigma_of(shear["sx"], shear["sy"], shear["sz"]), mu, atol=1e-6)
     assert (stages["residual"] <= 1e-10).all()
     # shear strains are zero and the cell symmetric: shear stresses are round-off, except on
-    # the last stages before a limit point, where the nearly singular stiffness amplifies it
-    assert np.abs(stages[["sxy", "syz", "szx"]].to_numpy()[:-3]).max() < 1e-9 * 5.0
+    # the last stages before a limit point, where the nearly singular stiffness amplifies it,
+    # and past a bifurcation (the internal stiffness no longer positive definite), where the
+    # path may leave the symmetric branch
+    symmetric = stages["stage"] < first_bifurcation(fcc14_scene(f"loading.mu_sigma={mu}"))
+    shear_stress = np.abs(stages[["sxy", "syz", "szx"]].to_numpy())[symmetric.to_numpy()]
+    assert shear_stress[:-3].max() < 1e-9 * 5.0
+
+
+def first_bifurcation(scene) -> int:
+    """First stage whose equilibrium has an internal stiffness with a negative eigenvalue of
+    its symmetric part (fcc14 mu_sigma = 0: stage 150, five stages before its z-face spheres
+    detach); a stage past the end when there is none."""
+    from gem.core.loadpath import stage_targets
+    from gem.core.packing import read_packing
+    from gem.engines.gem import solver_model, solver_settings, solver_targets
+    from gem.solver.path import make_workspace, run_path
+    from gem.solver.stage import stress_strain_tangent
+
+    packing = read_packing(scene.packing_path)
+    model, settings = solver_model(scene, packing), solver_settings(scene)
+    frozen = np.zeros(packing.n, bool)
+    ws = make_workspace(model, settings, frozen)
+    last = 0
+    for out in run_path(model, settings, solver_targets(stage_targets(scene)), frozen, ws):
+        if not out.converged:
+            break
+        last = out.stage
+        if stress_strain_tangent(model, settings, ws, out.equilibrium)[2] < 0:
+            return out.stage
+    return last + 1
 
 
 def test_small_displacement_is_linear_before_slip(fcc14_scene):

@@ -24,7 +24,9 @@ def test_tradeoff_gem_only_all_settings_converge(tmp_path):
     runs = pd.read_csv(out / "runs.csv")
     assert set(runs["engine"]) == {"gem"}
     assert (runs["status"] == "ok").all()
-    assert len(runs) == 11  # 6 increments, 4 tolerances, small geometry
+    # the reference check, 6 increments, 4 Newton tolerances, 4 path tolerances besides the
+    # default, x4 with whole stages, small geometry
+    assert len(runs) == 17
     readme = (out / "README.md").read_text()
     assert "## Every run" in readme and "error_note" in readme
     assert "nan" not in readme.lower().replace("nanosec", "")

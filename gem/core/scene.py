@@ -202,15 +202,16 @@ SCHEMA: dict[str, Any] = {
             "internal spheres that cannot be held are taken out of the solve",
         ),
         "timeout_s": Key(1800.0, float, positive, "wall-clock limit of a run"),
-        # opt-in: 0.005 puts fcc14's x4 increment within 2e-4 of the x1/16 run (5.6e-3 with
-        # whole stages), but its small sub-steps near the end meet contacts at the Coulomb
-        # threshold where Newton stalls, and the end of path moves (docs/model.md)
+        # 0.002: fcc14 mu_sigma = -1 / +1 within 8.4e-5 / 5.9e-5 (gamma_oct, relative max)
+        # of the x1/16 run at 0.0005; whole stages (0) are off by 4.4e-4 / 1.6e-3. The error
+        # falls about linearly with the tolerance (docs/model.md, "The stage solve")
         "path_tolerance": Key(
-            0.0,
+            0.002,
             float,
             nonnegative,
-            "largest turn (radians) of a sliding contact's force per sub-step; a stage is "
-            "halved until it holds (up to max_halvings); 0: whole stages",
+            "largest turn (radians) of a sliding contact's force per sub-step: a stage is "
+            "split into ceil(turn / path_tolerance) pieces, down to 2^-max_halvings of it; "
+            "0: whole stages",
         ),
     },
     "yade": {

@@ -214,6 +214,7 @@ def simulate(scene, *, progress: bool | None = None):
         row.update(
             n_detached=len(detached_now),
             substeps=out.substeps,
+            coarse_substeps=out.coarse,
             jump_ratio=out.jump_ratio,
             work=eq.work,
             stored_energy=spring_energy(

@@ -31,7 +31,13 @@ import numpy as np
 class NewtonSettings:
     tolerance: float
     max_iterations: int
-    line_search_halvings: int = 6
+    # 2^-20 of a step: a step capped at a quarter radius (StageProblem.limit_step) shrinks
+    # to ~1e-7 r, below the overlaps. With 6 halvings (1/64) Newton could not get back under
+    # its residual at a near-mechanism (fcc14 mu_sigma = -0.5 after its z-face spheres
+    # detach: every trial point destroyed the contacts at the Coulomb limit) and the path
+    # ended at stage 172, 11 stages before YADE and LIGGGHTS
+    line_search_halvings: int = 20
+    fallback_halvings: int = 5  # the step taken when no point along it lowers the residual
     reuse_factor: bool = True
     contraction: float = 0.1  # a back-substitution step must cut the residual by this
     deadline: float | None = None  # time.monotonic() value
@@ -90,13 +96,21 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
             first = dz.copy()
         # Backtracking: contacts opening and slips starting make the residual non-smooth; a
         # full step can overshoot into another stick/slip state and cycle there. Halve the
-        # step until the residual decreases (a few times); keep the last point tried.
-        alpha = 1.0
+        # step until the residual decreases (up to line_search_halvings times); keep the
+        # last point tried.
+        alpha, fallback = 1.0, None
         for k in range(settings.line_search_halvings):
             trial = problem.evaluate(z + alpha * dz)
-            if trial.norm < r or k == settings.line_search_halvings - 1:
+            if trial.norm < r:
                 break
+            if k == settings.fallback_halvings:
+                fallback = (alpha, trial)
             alpha *= 0.5
+        else:
+            # no decrease anywhere along the step: move by 2^-fallback_halvings of it all the
+            # same (a nearly zero step would stall Newton; this one may cross a status change
+            # and recover, or run away — a strain jump, which stop_reason reports)
+            alpha, trial = fallback or (alpha, trial)
         z = z + alpha * dz
         state = trial
         it += 1

@@ -9,6 +9,7 @@ outcomes out; the engine adapter (gem.engines.gem) translates a scene.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -100,6 +101,7 @@ class StageOutcome:
     residual: float
     substeps: int
     equilibrium: Equilibrium | None
+    coarse: int = 0  # sub-steps kept although their slip turn exceeds path_tolerance
     reason: str = ""
     jump_ratio: float = 0.0
     history: list | None = None
@@ -116,41 +118,99 @@ def advance(
     target: StageTarget,
     halvings_left: int,
 ) -> tuple[StageResult, int]:
-    """Reach ``target`` from ``eq`` (at ``start``), halving the step on failure, and while
-    a sliding contact's force turns by more than ``settings.path_tolerance`` (radians) in
-    one step: the Coulomb corrector integrates a step in one backward-Euler update, exact
-    for a fixed slip direction, off by O(turn) otherwise (docs/model.md, "Event-resolved
-    stages and detachment")."""
-    res = solve_stage(
-        model,
-        settings,
-        ws,
-        eq,
-        target.stress,
-        strain_control=target.strain_control,
-        target_strain=target.strain,
-    )
-    accurate = (
-        not res.converged
-        or settings.path_tolerance <= 0
-        or slip_turn(model, eq, res.equilibrium, settings.small) <= settings.path_tolerance
-    )
-    if (res.converged and accurate) or halvings_left == 0 or res.reason == "wall-clock limit":
+    """Reach ``target`` from ``eq`` (at ``start``) in sub-steps: halved when a step finds no
+    equilibrium, and split into ⌈turn / path_tolerance⌉ equal pieces when a sliding
+    contact's force turns by more than ``settings.path_tolerance`` (radians) in it. The
+    Coulomb corrector integrates a step in one backward-Euler update, exact for a fixed slip
+    direction and off by O(turn) otherwise, so the tolerance sets the path error
+    (docs/model.md, "The stage solve"). No piece is finer than 2^-max_halvings of the
+    stage. Returns the result and the number of sub-steps solved."""
+    res = solve_detaching(model, settings, ws, eq, target)
+    frozen = ws.frozen.copy()
+    tol = settings.path_tolerance
+    turn = slip_turn(model, eq, res.equilibrium, settings.small) if res.converged else 0.0
+    if tol <= 0 or turn <= tol:
+        turn = 0.0
+    if (res.converged and not turn) or halvings_left == 0 or res.reason == "wall-clock limit":
+        res.coarse += int(bool(turn))
         return res, 1
-    mid = StageTarget(
-        target.stage,
-        target.phase,
-        0.5 * (start.stress + target.stress),
-        target.strain_control,
-        np.where(target.strain_control, 0.5 * (eq.strain + target.strain), target.strain),
-    )
-    first, n1 = advance(model, settings, ws, eq, start, mid, halvings_left - 1)
-    if not first.converged:
-        first.iterations += res.iterations
-        return first, n1 + 1
-    second, n2 = advance(model, settings, ws, first.equilibrium, mid, target, halvings_left - 1)
-    second.iterations += res.iterations + first.iterations
-    return second, n1 + n2 + 1
+    k = 2 if not res.converged else min(math.ceil(turn / tol), 2**halvings_left)
+    levels = max(1, math.ceil(math.log2(k)))
+    spent, pieces, here, at, coarse = res.iterations, 1, eq, start, 0
+    piece = res
+    for i in range(1, k + 1):
+        f = i / k
+        step = StageTarget(
+            target.stage,
+            target.phase,
+            start.stress + f * (target.stress - start.stress),
+            target.strain_control,
+            np.where(
+                target.strain_control, eq.strain + f * (target.strain - eq.strain), target.strain
+            ),
+        )
+        piece, more = advance(model, settings, ws, here, at, step, halvings_left - levels)
+        spent, pieces = spent + piece.iterations, pieces + more
+        if not piece.converged:
+            break
+        here, at = piece.equilibrium, step
+        coarse += piece.coarse
+    if res.converged and not piece.converged:
+        # the finer pieces found no equilibrium where the whole step did: typically
+        # contacts sitting exactly at the Coulomb limit, which small steps flip between
+        # stick and slip (a kink of the path). Keep the whole step: an exact equilibrium at
+        # the target, integrated more coarsely than the tolerance asks (``coarse``)
+        res.iterations, res.coarse = spent, 1
+        if not np.array_equal(ws.frozen, frozen):
+            ws.set_frozen(frozen)  # the spheres held when the whole step converged
+        return res, pieces
+    if piece.converged:
+        piece.coarse = coarse
+    piece.iterations = spent
+    return piece, pieces
+
+
+MAX_DETACH_ROUNDS = 4
+
+
+def solve_detaching(
+    model: Model, settings: Settings, ws: Workspace, eq: Equilibrium, target: StageTarget
+) -> StageResult:
+    """One step to ``target``; if it finds no equilibrium and internal spheres have lost
+    every contact in the last trial, hold them where they were (``ws.frozen``) and solve
+    again — a singular system, not a loss of stability of the assembly. A detachment is
+    kept only if it gives an equilibrium; otherwise the held set is restored and the
+    first failure returned (so halving sees the system as it was)."""
+
+    def solve():
+        return solve_stage(
+            model,
+            settings,
+            ws,
+            eq,
+            target.stress,
+            strain_control=target.strain_control,
+            target_strain=target.strain,
+        )
+
+    first = res = solve()
+    before = ws.frozen.copy()
+    internal = ~model.boundary
+    for _round in range(MAX_DETACH_ROUNDS):
+        if res.converged or res.last_state is None or res.reason == "wall-clock limit":
+            break
+        st = res.last_state
+        lost = internal & ~ws.frozen & (touching_contacts(model, st.pairs, st.contacts) == 0)
+        if not lost.any():
+            break
+        ws.set_frozen(ws.frozen | lost)
+        res = solve()
+        res.iterations += first.iterations
+    if res.converged or res is first:
+        return res
+    ws.set_frozen(before)
+    first.iterations = res.iterations
+    return first
 
 
 def slip_turn(model: Model, before: Equilibrium, after: Equilibrium, small: bool) -> float:
@@ -180,9 +240,6 @@ def run_path(model: Model, settings: Settings, targets, frozen: np.ndarray, ws=N
         yield from _stages(model, settings, ws, targets, np.asarray(frozen, bool).copy())
 
 
-MAX_DETACH_ROUNDS = 4
-
-
 def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
     """Stage after stage, with detachment and re-contact (docs/model.md, "Event-resolved
     stages and detachment"): a sphere left without a load-carrying contact leaves the
@@ -203,19 +260,7 @@ def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
                 target, strain=np.where(target.strain_control, base + target.strain, 0.0)
             )
         res, pieces = advance(model, settings, ws, eq, start, target, settings.max_halvings)
-        for _round in range(MAX_DETACH_ROUNDS):
-            if res.converged or res.last_state is None or res.reason == "wall-clock limit":
-                break
-            # spheres that lost every contact in the last trial: a singular system, not a
-            # loss of stability of the assembly. Hold them where they were and solve again.
-            st = res.last_state
-            lost = internal & ~detached & (touching_contacts(model, st.pairs, st.contacts) == 0)
-            if not lost.any():
-                break
-            detached = detached | lost
-            ws.set_frozen(detached)
-            res, more = advance(model, settings, ws, eq, start, target, settings.max_halvings)
-            pieces += more
+        detached = ws.frozen.copy()  # spheres that lost their contacts within the stage
         if res.converged:
             new = res.equilibrium
             loads = loaded_contacts(model, new.pairs, new.contacts)
@@ -250,6 +295,7 @@ def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
             residual=res.residual,
             substeps=pieces,
             equilibrium=res.equilibrium,
+            coarse=res.coarse,
             reason=res.reason,
             jump_ratio=res.jump_ratio,
             history=res.history,

@@ -67,6 +67,7 @@ class StageResult:
     jump_ratio: float = 0.0  # |converged − predicted strain increment| / |predicted|
     history: list = field(default_factory=list)
     last_state: object = None  # the last Newton state (a failed stage: where it gave up)
+    coarse: int = 0  # pieces kept whole although their slip turn exceeds path_tolerance
 
 
 @dataclass

@@ -6,9 +6,9 @@ that it is converged: GEM at increment/4 must differ from it far less than the s
 error reported), then one-at-a-time sweeps around each engine's defaults —
 GEM: stress increment ×4 … ×1/8, Newton tolerance 1e-4 … 1e-12, small vs updated geometry;
 YADE / LIGGGHTS: damping, timestep factor, settling (unbalanced-force) tolerance, servo
-gain, density scaling. Each run's error against the reference — γoct and εv at equal
-target stress (interpolated in σz on the shear path, so runs with other increments
-compare), RMS and max relative to the reference's max; the stress ratio of the first
+gain, density scaling. Each run's error against the reference — γoct and εv at the run's
+own shear stages, the reference interpolated there in target σz (exact at common stages),
+RMS and max relative to the reference's max; the stress ratio of the first
 slip; the end of path — and its cost (wall time, median of repeats; steps/iterations).
 
 Every setting is one task of the Dask sweep layer (gem.studies.sweep: a LocalCluster of
@@ -66,6 +66,26 @@ def sweeps(scene, engines) -> list[Setting]:
             )
         for tol in (1e-4, 1e-6, 1e-8, 1e-12):
             out.append(Setting("gem", "tolerance", f"{tol:g}", (f"gem.tolerance={tol!r}",)))
+        for turn in PATH_TOLERANCES:
+            if turn != scene.data["gem"]["path_tolerance"]:
+                out.append(
+                    Setting(
+                        "gem", "path_tolerance", f"{turn:g}", (f"gem.path_tolerance={turn!r}",)
+                    )
+                )
+        # the coarsest increment without sub-steps: the cheapest GEM run there is
+        out.append(
+            Setting(
+                "gem",
+                "increment, path_tolerance",
+                "×4, 0",
+                (
+                    f"loading.increment={inc * 4.0!r}",
+                    f"loading.max_stages={max(1, int(round(max_st / 4.0)))}",
+                    "gem.path_tolerance=0.0",
+                ),
+            )
+        )
         out.append(Setting("gem", "geometry", "small", ("gem.geometry=small",)))
     for e in [e for e in engines if e != "gem"]:
         d = scene.data[e]
@@ -87,21 +107,25 @@ def sweeps(scene, engines) -> list[Setting]:
 
 
 REFERENCE_FACTOR = 16
+REFERENCE_PATH_TOLERANCE = 0.0005  # a quarter of the default: GEM's error is about linear in it
+PATH_TOLERANCES = (0.0, 0.02, 0.005, 0.002, 0.0005)
 
 
-def reference_setting(scene) -> Setting:
-    """GEM at 1/16 of the scene's increment and tolerance 1e-12: half the finest sweep step."""
+def reference_setting(scene, factor: int = REFERENCE_FACTOR, knob="reference") -> Setting:
+    """GEM at 1/16 of the scene's increment (half the finest sweep step), Newton tolerance
+    1e-12 and path tolerance REFERENCE_PATH_TOLERANCE; with ``factor`` 8 and knob
+    "reference check", the run that tells whether the reference is converged."""
     inc = scene.data["loading"]["increment"]
     max_st = scene.data["loading"]["max_stages"]
-    f = REFERENCE_FACTOR
     return Setting(
         "gem",
-        "reference",
-        f"×1/{f}, tol 1e-12",
+        knob,
+        f"×1/{factor}, tol 1e-12, path {REFERENCE_PATH_TOLERANCE:g}",
         (
-            f"loading.increment={inc / f!r}",
-            f"loading.max_stages={max_st * f}",
+            f"loading.increment={inc / factor!r}",
+            f"loading.max_stages={max_st * factor}",
             "gem.tolerance=1e-12",
+            f"gem.path_tolerance={REFERENCE_PATH_TOLERANCE!r}",
         ),
     )
 
@@ -153,13 +177,19 @@ def errors(rec: dict, ref: dict) -> dict:
         max(a["target_sz"].min(), b["target_sz"].min()),
         min(a["target_sz"].max(), b["target_sz"].max()),
     )
-    grid = b[(b["target_sz"] >= lo) & (b["target_sz"] <= hi)]
+    # at the run's own stages, the reference interpolated: its stages are 16x finer and,
+    # for the GEM increments swept, include the run's (so the difference there is the
+    # method's error alone). Interpolating the run on the reference's grid instead would
+    # add the run's own interpolation error, O(increment^2 * curvature) — near the peak,
+    # where the strain accelerates, that dominated the x4 errors (fcc14: 4.5e-3 against
+    # 1.6e-3 at the x4 stages).
+    grid = a[(a["target_sz"] >= lo) & (a["target_sz"] <= hi)]
     if len(grid) == 0:
         # e.g. a coarse increment whose only shear stage lies beyond the reference's end
-        return {"error_note": "no reference stage within this run's stress range"}
+        return {"error_note": "no stage within the reference's stress range"}
     for q in ("gamma_oct", "eps_v"):
-        ra = np.interp(grid["target_sz"], a["target_sz"], a[q])
-        d = ra - grid[q].to_numpy()
+        rb = np.interp(grid["target_sz"], b["target_sz"], b[q])
+        d = grid[q].to_numpy() - rb
         scale = max(np.abs(b[q]).max(), 1e-300)
         out[f"{q}_rel_rms"] = float(np.sqrt(np.mean(d**2)) / scale)
         out[f"{q}_rel_max"] = float(np.abs(d).max() / scale)
@@ -216,9 +246,9 @@ def analyse(
         row["scene"] = scene_name
         rows.append(row)
     df = pd.DataFrame(rows)
-    # converged? the two finest GEM runs (×1/8 and the ×1/16 reference) must differ far less
+    # converged? the reference and its check (x1/8, same tolerances) must differ far less
     # than the errors the table reports for every other setting
-    finest = df[(df["engine"] == "gem") & (df["knob"] == "increment") & (df["value"] == "×0.125")]
+    finest = df[(df["engine"] == "gem") & (df["knob"] == "reference check")]
     conv = float(finest[ERROR].iloc[0]) if len(finest) else math.nan
     others = df.drop(finest.index)[ERROR].dropna()
     others = others[others > 0]
@@ -229,13 +259,13 @@ def analyse(
         else "NOT well below: errors near this size are within the reference's own uncertainty"
     )
     notes = [
-        f"reference: GEM, increment ×1/{REFERENCE_FACTOR}, tolerance 1e-12 "
-        f"({ref['wall_s']:.1f} s). Converged check: "
-        f"GEM ×1/8 differs from it by {ERROR} = {conv:.2e}; "
+        f"reference: GEM, increment ×1/{REFERENCE_FACTOR}, tolerance 1e-12, path tolerance "
+        f"{REFERENCE_PATH_TOLERANCE:g} ({ref['wall_s']:.1f} s). Converged check: "
+        f"GEM ×1/8 at the same tolerances differs from it by {ERROR} = {conv:.2e}; "
         f"the smallest error of any other setting is "
-        f"{smallest:.2e} ({verdict}). GEM's error falls about linearly with the increment "
-        "(the Coulomb corrector is backward Euler), so the reference itself is uncertain "
-        "by about the ×1/8 difference."
+        f"{smallest:.2e} ({verdict}). GEM's error is set by gem.path_tolerance (about "
+        "linear in it) and, with whole stages (path tolerance 0), falls about linearly with "
+        "the increment (the Coulomb corrector is backward Euler)."
     ]
     fig, ax = plt.subplots(figsize=(6.4, 4.8))
     colours = {"gem": "k", "yade": "tab:blue", "liggghts": "tab:red"}
@@ -318,7 +348,10 @@ def main(argv=None) -> int:
     with client_for(args.workers, args.scheduler) as client:
         for name, path, base in cases:
             scene = load_scene(path, list(base))
-            todo = [reference_setting(scene)] + sweeps(scene, engines)
+            todo = [
+                reference_setting(scene),
+                reference_setting(scene, 8, "reference check"),
+            ] + sweeps(scene, engines)
             t0 = time.perf_counter()
             pts = points(path, base, todo, args.repeats)
             recs = [
@@ -367,8 +400,9 @@ def main(argv=None) -> int:
         "# Speed against accuracy",
         "",
         f"Error metric: `{ERROR}` — max over the shear path of |γoct − γoct,ref| "
-        "at equal target σz "
-        "(interpolated), relative to the reference's max γoct (the paper's γoct). Engines: "
+        "at the run's shear stages (the 16x finer reference interpolated in target σz; "
+        "exact at common stages), relative to the reference's max γoct (the paper's γoct). "
+        "Engines: "
         + ", ".join(f"{e} {versions.get(e, '?')}" for e in engines)
         + ".",
         "",
