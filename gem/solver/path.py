@@ -201,11 +201,25 @@ def solve_detaching(
             break
         st = res.last_state
         lost = internal & ~ws.frozen & (touching_contacts(model, st.pairs, st.contacts) == 0)
+        if not lost.any() and _round == 0:
+            # Newton may fail near the loss of contact without its last trial showing it
+            # (short line-search steps): ask the tangent step from the start instead
+            st = next_statuses(model, settings, ws, eq, target)
+            lost = internal & ~ws.frozen & (touching_contacts(model, st.pairs, st.contacts) == 0)
         if not lost.any():
             break
         ws.set_frozen(ws.frozen | lost)
         res = solve()
         res.iterations += first.iterations
+    if res.converged and res is not first:
+        # a sphere held out must be free at the equilibrium found: if one of its contacts
+        # is closed there it would carry load, and the "equilibrium" is an artefact of
+        # holding it (a Newton trial that wandered off had opened its contacts)
+        new = res.equilibrium
+        held = ws.frozen & ~before
+        closed = overlapping_contacts(model, new.pairs, new.contacts)
+        if (closed[held] > 0).any():
+            res = replace(res, converged=False)
     if res.converged or res is first:
         return res
     ws.set_frozen(before)
