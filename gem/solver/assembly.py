@@ -23,8 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-
-from gem.solver.kinematics import cross, skew
+from numba import njit
 
 
 @dataclass
@@ -86,44 +85,128 @@ def dof_index(pairs: np.ndarray) -> np.ndarray:
     return np.concatenate([6 * a[:, None] + k, 6 * b[:, None] + k], axis=1)
 
 
-def contact_B(normal: np.ndarray, rotations: bool) -> np.ndarray:
-    """(m,3,12) map from [x_A, Θ_A, x_B, Θ_B] to the relative displacement Δd = B q."""
-    m = len(normal)
-    B = np.zeros((m, 3, 12))
-    eye = np.eye(3)[None]
-    B[:, :, 0:3] = -eye
-    B[:, :, 6:9] = eye
-    if rotations:
-        N = skew(normal)
-        B[:, :, 3:6] = N
-        B[:, :, 9:12] = N
-    return B
-
-
 def contact_forces(state, rotations: bool) -> np.ndarray:
     """(m,12) generalised forces Bᵀ f on [A, B] (moments divided by r): with N v = n × v,
     Nᵀ f = f × n."""
-    f = state.force
-    fc = np.zeros((len(f), 12))
-    fc[:, 0:3] = -f
-    fc[:, 6:9] = f
-    if rotations:
-        m = cross(f, state.normal)
-        fc[:, 3:6] = m
-        fc[:, 9:12] = m
-    return fc
+    return _contact_forces(state.fn, state.normal, state.ft, rotations)
 
 
 def contact_stiffness(state, rotations: bool) -> np.ndarray:
     """(m,12,12) Kc with dF = −Kc dq: Bᵀ D B minus the rotating-normal term Bᵀ (fn/ℓ) P B_t."""
-    B = contact_B(state.normal, rotations)
-    BT = B.transpose(0, 2, 1)
-    Kc = BT @ (state.D @ B)  # batched matmul: ~20x faster than a 3-operand einsum
-    if np.any(state.geo):
-        Bt = contact_B(state.normal, False)
-        P = np.eye(3)[None] - state.normal[:, :, None] * state.normal[:, None, :]
-        Kc -= BT @ ((state.geo[:, None, None] * P) @ Bt)
+    return _contact_stiffness(state.normal, state.D, state.geo, rotations)
+
+
+# Compiled kernels (docs/decisions.md, "numba for the contact kernel"): per contact the work
+# is a few hundred flops, and as batched numpy it was mostly call overhead and (m,12,12)
+# temporaries. One loop over the contacts, and the scatter loops of ReducedPattern in the
+# order np.bincount sums, so the sums are the same.
+
+
+@njit(cache=True)
+def _contact_forces(fn, normal, ft, rotations):
+    m = fn.shape[0]
+    fc = np.zeros((m, 12))
+    for c in range(m):
+        n = normal[c]
+        f0 = fn[c] * n[0] + ft[c, 0]
+        f1 = fn[c] * n[1] + ft[c, 1]
+        f2 = fn[c] * n[2] + ft[c, 2]
+        fc[c, 0], fc[c, 1], fc[c, 2] = -f0, -f1, -f2
+        fc[c, 6], fc[c, 7], fc[c, 8] = f0, f1, f2
+        if rotations:
+            m0, m1, m2 = f1 * n[2] - f2 * n[1], f2 * n[0] - f0 * n[2], f0 * n[1] - f1 * n[0]
+            fc[c, 3], fc[c, 4], fc[c, 5] = m0, m1, m2
+            fc[c, 9], fc[c, 10], fc[c, 11] = m0, m1, m2
+    return fc
+
+
+@njit(cache=True, inline="always")
+def _block(K, n, D, geo, rotations, N, DN):
+    """K (12,12) ← the contact block Kc of one contact, from B = [−I, N, I, N] written out:
+    with M = D − geo·P (the rotating-normal term acts on translations only),
+
+        Kc = [[ M,  −DN, −M,  −DN],        N = skew(n), N v = n × v
+              [−NᵀM, NᵀDN, NᵀM, NᵀDN],
+              [−M,   DN,  M,   DN],
+              [−NᵀM, NᵀDN, NᵀM, NᵀDN]]     (rotation rows and columns 0 without rotations).
+
+    N and DN are (3,3) scratch arrays of the caller (no allocation per contact). Products
+    are summed in the order of the batched matmuls Bᵀ (D B) − Bᵀ ((geo P) B_t) they replace.
+    """
+    N[0, 0], N[0, 1], N[0, 2] = 0.0, -n[2], n[1]
+    N[1, 0], N[1, 1], N[1, 2] = n[2], 0.0, -n[0]
+    N[2, 0], N[2, 1], N[2, 2] = -n[1], n[0], 0.0
+    for i in range(3):
+        for j in range(3):
+            M = D[i, j] - geo * ((1.0 if i == j else 0.0) - n[i] * n[j])
+            K[i, j], K[i, 6 + j], K[6 + i, j], K[6 + i, 6 + j] = M, -M, -M, M
+    if not rotations:
+        return
+    for i in range(3):
+        for j in range(3):
+            DN[i, j] = D[i, 0] * N[0, j] + D[i, 1] * N[1, j] + D[i, 2] * N[2, j]
+    for i in range(3):
+        for j in range(3):
+            NtD = N[0, i] * D[0, j] + N[1, i] * D[1, j] + N[2, i] * D[2, j]
+            NtG = 0.0
+            for k in range(3):
+                NtG += N[k, i] * (geo * ((1.0 if k == j else 0.0) - n[k] * n[j]))
+            NtM = NtD - NtG
+            NtDN = N[0, i] * DN[0, j] + N[1, i] * DN[1, j] + N[2, i] * DN[2, j]
+            dn = DN[i, j]
+            K[i, 3 + j], K[i, 9 + j], K[6 + i, 3 + j], K[6 + i, 9 + j] = -dn, -dn, dn, dn
+            K[3 + i, j], K[3 + i, 6 + j], K[9 + i, j], K[9 + i, 6 + j] = -NtM, NtM, -NtM, NtM
+            K[3 + i, 3 + j], K[3 + i, 9 + j] = NtDN, NtDN
+            K[9 + i, 3 + j], K[9 + i, 9 + j] = NtDN, NtDN
+
+
+@njit(cache=True)
+def _contact_stiffness(normal, D, geo, rotations):
+    m = normal.shape[0]
+    Kc = np.zeros((m, 12, 12))
+    N, DN = np.empty((3, 3)), np.empty((3, 3))
+    for c in range(m):
+        _block(Kc[c], normal[c], D[c], geo[c], rotations, N, DN)
     return Kc
+
+
+@njit(cache=True)
+def _stiffness_values(start, local, weight, normal, D, geo, rotations, strain_block):
+    """Kc.ravel()[src] * weight (then the strain block) without forming Kc: contact c's
+    entries are start[c]:start[c+1], at local = src − 144 c in its block."""
+    m = normal.shape[0]
+    ne = local.shape[0]
+    v = np.empty(ne + 9)
+    K = np.zeros((12, 12))
+    Kf = K.reshape(144)
+    N, DN = np.empty((3, 3)), np.empty((3, 3))
+    for c in range(m):
+        if start[c] == start[c + 1]:
+            continue
+        _block(K, normal[c], D[c], geo[c], rotations, N, DN)
+        for e in range(start[c], start[c + 1]):
+            v[e] = Kf[local[e]] * weight[e]
+    for e in range(9):
+        v[ne + e] = strain_block[e]
+    return v
+
+
+@njit(cache=True)
+def _gather_sum(col, coef, src, x, size):
+    """np.bincount(col, coef * x[src], minlength=size), summed in the same order."""
+    out = np.zeros(size)
+    for e in range(col.shape[0]):
+        out[col[e]] += coef[e] * x[src[e]]
+    return out
+
+
+@njit(cache=True)
+def _scatter_sum(key, values, size):
+    """np.bincount(key, values, minlength=size), summed in the same order."""
+    out = np.zeros(size)
+    for e in range(key.shape[0]):
+        out[key[e]] += values[e]
+    return out
 
 
 class ReducedPattern:
@@ -154,6 +237,10 @@ class ReducedPattern:
         sign = np.where(ci < nf, -1.0, 1.0)
         self.mat_src = src
         self.mat_weight = sign * wi * wj
+        # the same entries contact by contact: contact c's are mat_start[c]:mat_start[c+1]
+        self.mat_start = np.searchsorted(src, 144 * np.arange(len(pairs) + 1))
+        local = src - 144 * np.repeat(np.arange(len(pairs)), np.diff(self.mat_start))
+        self.mat_local = local.astype(np.int16)  # < 144
         k3 = np.arange(nf, nf + 3)
         strain_rows = np.repeat(k3, 3)
         strain_cols = np.tile(k3, 3)
@@ -172,20 +259,33 @@ class ReducedPattern:
 
     def vector(self, fc: np.ndarray) -> np.ndarray:
         """Tᵀ F: reduced generalised forces (length size)."""
-        return np.bincount(
-            self.vec_col, self.vec_coef * fc.ravel()[self.vec_src], minlength=self.size
-        )
+        return _gather_sum(self.vec_col, self.vec_coef, self.vec_src, fc.ravel(), self.size)
 
     def values(self, Kc: np.ndarray, strain_block: np.ndarray) -> np.ndarray:
         """Entry values in pattern order (before summing duplicates)."""
         v = Kc.ravel()[self.mat_src] * self.mat_weight
         return np.concatenate([v, np.asarray(strain_block, float).ravel()])
 
+    def stiffness_values(self, state, rotations: bool, strain_block) -> np.ndarray:
+        """``values(contact_stiffness(state, rotations), strain_block)`` without the
+        (m,12,12) blocks in memory (each block is built and scattered at once)."""
+        block = np.ascontiguousarray(strain_block, np.float64).ravel()
+        return _stiffness_values(
+            self.mat_start,
+            self.mat_local,
+            self.mat_weight,
+            state.normal,
+            state.D,
+            state.geo,
+            rotations,
+            block,
+        )
+
     def dense(self, values: np.ndarray) -> np.ndarray:
-        return np.bincount(self.dense_key, values, minlength=self.size * self.size).reshape(
+        return _scatter_sum(self.dense_key, values, self.size * self.size).reshape(
             self.size, self.size
         )
 
     def sparse(self, values: np.ndarray) -> sp.csc_matrix:
-        data = np.bincount(self.mat_pos, values, minlength=self.nnz)
+        data = _scatter_sum(self.mat_pos, values, self.nnz)
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))

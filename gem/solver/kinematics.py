@@ -21,16 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-
-def skew(n: np.ndarray) -> np.ndarray:
-    """(m,3) → (m,3,3) with skew(n) @ v = n × v."""
-    m = len(n)
-    s = np.zeros((m, 3, 3))
-    s[:, 0, 1], s[:, 0, 2] = -n[:, 2], n[:, 1]
-    s[:, 1, 0], s[:, 1, 2] = n[:, 2], -n[:, 0]
-    s[:, 2, 0], s[:, 2, 1] = -n[:, 1], n[:, 0]
-    return s
+from numba import njit
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -62,12 +53,6 @@ def rotate_to(v: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
             + u * np.einsum("ij,ij->i", u, vk)[:, None] * (1.0 - c[k, None])
         )
     return out
-
-
-def rotate_about(v: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rodrigues rotation of v about unit axes by angles (row-wise)."""
-    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
-    return v * c + cross(axis, v) * s + axis * np.einsum("ij,ij->i", axis, v)[:, None] * (1.0 - c)
 
 
 @dataclass
@@ -121,95 +106,179 @@ def evaluate(
     ft_old, n_old: tangential force and normal at the last equilibrium. ``small``:
     small-displacement analysis — normals, branches and distances stay the reference
     ones and the overlap changes by −n·(u_B − u_A).
+
+    The contact law itself is :func:`_contact_law`, one compiled loop over the pairs.
     """
-    a, b = pairs[:, 0], pairs[:, 1]
-    rsum = radius[a] + radius[b]
-    l0 = ref_pos[b] - ref_pos[a]
-    dist0 = np.linalg.norm(l0, axis=1)
-    du = u[b] - u[a]
-    if small:
-        branch = l0
-        n = l0 / dist0[:, None]
-        overlap = (rsum - dist0) - np.einsum("ij,ij->i", n, du)
-        dist = rsum - overlap
-    else:
-        branch = l0 + du
-        dist = np.linalg.norm(branch, axis=1)
-        n = branch / dist[:, None]
-        # |l0 + du| − |l0| without cancellation: (2 l0·du + |du|²)/(|l| + |l0|)
-        growth = (2.0 * np.einsum("ij,ij->i", l0, du) + np.einsum("ij,ij->i", du, du)) / (
-            dist + dist0
-        )
-        overlap = (rsum - dist0) - growth
-    active = overlap >= -law.touch_tol * rsum
-    fn = np.where(active, law.kn * np.maximum(overlap, 0.0), 0.0)
-
-    dd = disp[b] - disp[a]
-    if rotations:
-        dd = dd + cross(n, theta[a]) + cross(n, theta[b])
-    ddt = dd - n * np.einsum("ij,ij->i", n, dd)[:, None]
-    if small:
-        ft_rot = ft_old
-    else:
-        ft_rot = rotate_to(ft_old, n_old, n)
-        if rotations:
-            # twist of the contact frame about n by the mean spin of the two spheres
-            spin = 0.5 * (
-                np.einsum("ij,ij->i", theta[a], n) / radius[a]
-                + np.einsum("ij,ij->i", theta[b], n) / radius[b]
-            )
-            ft_rot = rotate_about(ft_rot, n, spin)
-        ft_rot = ft_rot - n * np.einsum("ij,ij->i", n, ft_rot)[:, None]
-    ft_trial = np.where(active[:, None], ft_rot - law.kt * ddt, 0.0)
-    trial_norm = np.linalg.norm(ft_trial, axis=1)
-    limit = law.mu * fn
-    sliding = active & (trial_norm > limit)
-    scale = np.ones_like(trial_norm)
-    nz = sliding & (trial_norm > 0)
-    scale[nz] = limit[nz] / trial_norm[nz]
-    ft = ft_trial * scale[:, None]
-    slip = np.zeros_like(fn)
-    if law.kt > 0:
-        slip[sliding] = (trial_norm[sliding] - limit[sliding]) / law.kt
-
-    # consistent tangent D (df = −D Δd): normal kn n nᵀ; sticking kt P; sliding loses the
-    # tangential stiffness along the slip direction and couples ft to fn through μ.
-    P = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
-    D = law.kn * n[:, :, None] * n[:, None, :] + law.kt * P
-    if sliding.any():
-        s = sliding
-        that = np.zeros((s.sum(), 3))
-        pos_t = trial_norm[s] > 0
-        that[pos_t] = ft_trial[s][pos_t] / trial_norm[s][pos_t, None]
-        ratio = np.where(
-            trial_norm[s] > 0, limit[s] / np.where(trial_norm[s] > 0, trial_norm[s], 1.0), 0.0
-        )
-        tt = that[:, :, None] * that[:, None, :]
-        Ds = (
-            law.kn * n[s][:, :, None] * n[s][:, None, :]
-            + law.mu * law.kn * that[:, :, None] * n[s][:, None, :]
-            + law.kt * ratio[:, None, None] * (P[s] - tt)
-        )
-        D[s] = Ds
-    # Touching but unloaded contacts (fn = 0) "slide" at any tangential trial; their
-    # consistent tangent would drop kt and leave rotations without stiffness on the very
-    # first iteration from the stress-free state. Use the sticking tangent there: only
-    # Newton's path changes, the residual (and so the equilibrium) stays exact.
-    unloaded = sliding & (fn <= 0)
-    D[unloaded] = law.kn * n[unloaded][:, :, None] * n[unloaded][:, None, :] + law.kt * P[unloaded]
-    D[~active] = 0.0
-    geo = np.where(active & ~np.full_like(active, small), fn / dist, 0.0)
-    return ContactState(
-        normal=n,
-        branch=branch,
-        dist=dist,
-        overlap=overlap,
-        active=active,
-        fn=fn,
-        ft=ft,
-        ft_trial=ft_trial,
-        sliding=sliding & (fn > 0),
-        slip=slip,
-        D=D,
-        geo=geo,
+    f64 = np.float64
+    out = _contact_law(
+        np.ascontiguousarray(pairs, np.int64),
+        np.ascontiguousarray(radius, f64),
+        np.ascontiguousarray(ref_pos, f64),
+        np.ascontiguousarray(u, f64),
+        np.ascontiguousarray(disp, f64),
+        np.ascontiguousarray(theta, f64),
+        np.ascontiguousarray(ft_old, f64),
+        np.ascontiguousarray(n_old, f64),
+        float(law.kn),
+        float(law.kt),
+        float(law.mu),
+        float(law.touch_tol),
+        bool(small),
+        bool(rotations),
     )
+    return ContactState(*out)
+
+
+@njit(cache=True)
+def _contact_law(
+    pairs, radius, ref_pos, u, disp, theta, ft_old, n_old, kn, kt, mu, touch_tol, small, rotations
+):
+    """The contact law of :func:`evaluate`, pair by pair (returns the ContactState fields).
+
+    Compiled because the arithmetic per contact is a few hundred flops: as whole-array
+    numpy it cost ~0.5 ms per call at 300 contacts, almost all of it call overhead of some
+    sixty small array operations (docs/decisions.md, "numba for the contact kernel").
+    """
+    m = pairs.shape[0]
+    normal = np.zeros((m, 3))
+    branch = np.zeros((m, 3))
+    dist = np.zeros(m)
+    overlap = np.zeros(m)
+    active = np.zeros(m, np.bool_)
+    fn = np.zeros(m)
+    ft = np.zeros((m, 3))
+    ft_trial = np.zeros((m, 3))
+    sliding = np.zeros(m, np.bool_)
+    slip = np.zeros(m)
+    D = np.zeros((m, 3, 3))
+    geo = np.zeros(m)
+    n = np.empty(3)
+    du = np.empty(3)
+    l0 = np.empty(3)
+    dd = np.empty(3)
+    fr = np.empty(3)
+    that = np.empty(3)
+    for c in range(m):
+        a, b = pairs[c, 0], pairs[c, 1]
+        rsum = radius[a] + radius[b]
+        for i in range(3):
+            l0[i] = ref_pos[b, i] - ref_pos[a, i]
+            du[i] = u[b, i] - u[a, i]
+        dist0 = np.sqrt(l0[0] * l0[0] + l0[1] * l0[1] + l0[2] * l0[2])
+        if small:
+            for i in range(3):
+                branch[c, i] = l0[i]
+                n[i] = l0[i] / dist0
+            overlap[c] = (rsum - dist0) - (n[0] * du[0] + n[1] * du[1] + n[2] * du[2])
+            dist[c] = rsum - overlap[c]
+        else:
+            for i in range(3):
+                branch[c, i] = l0[i] + du[i]
+            bl = branch[c]
+            dist[c] = np.sqrt(bl[0] * bl[0] + bl[1] * bl[1] + bl[2] * bl[2])
+            for i in range(3):
+                n[i] = bl[i] / dist[c]
+            # |l0 + du| − |l0| without cancellation: (2 l0·du + |du|²)/(|l| + |l0|)
+            l0du = l0[0] * du[0] + l0[1] * du[1] + l0[2] * du[2]
+            dudu = du[0] * du[0] + du[1] * du[1] + du[2] * du[2]
+            overlap[c] = (rsum - dist0) - (2.0 * l0du + dudu) / (dist[c] + dist0)
+        normal[c] = n
+        active[c] = overlap[c] >= -touch_tol * rsum
+        if not active[c]:
+            continue  # open: no force, no stiffness (D, geo, ft stay 0)
+        fn[c] = kn * max(overlap[c], 0.0)
+
+        # relative displacement of the contact points, Δd = Δx_B − Δx_A + n × (Θ_A + Θ_B)
+        for i in range(3):
+            dd[i] = disp[b, i] - disp[a, i]
+        if rotations:
+            ta, tb = theta[a], theta[b]
+            dd[0] = dd[0] + (n[1] * ta[2] - n[2] * ta[1]) + (n[1] * tb[2] - n[2] * tb[1])
+            dd[1] = dd[1] + (n[2] * ta[0] - n[0] * ta[2]) + (n[2] * tb[0] - n[0] * tb[2])
+            dd[2] = dd[2] + (n[0] * ta[1] - n[1] * ta[0]) + (n[0] * tb[1] - n[1] * tb[0])
+        ndd = n[0] * dd[0] + n[1] * dd[1] + n[2] * dd[2]
+
+        # the old tangential force carried with the contact frame
+        for i in range(3):
+            fr[i] = ft_old[c, i]
+        if not small:
+            _rotate_to(fr, n_old[c], n)
+            if rotations:
+                # twist of the contact frame about n by the mean spin of the two spheres
+                ta, tb = theta[a], theta[b]
+                spin = 0.5 * (
+                    (ta[0] * n[0] + ta[1] * n[1] + ta[2] * n[2]) / radius[a]
+                    + (tb[0] * n[0] + tb[1] * n[1] + tb[2] * n[2]) / radius[b]
+                )
+                _rotate_about(fr, n, spin)
+            nfr = n[0] * fr[0] + n[1] * fr[1] + n[2] * fr[2]
+            for i in range(3):
+                fr[i] = fr[i] - n[i] * nfr
+
+        # elastic predictor Δft = −kt Δd_t, then the Coulomb corrector |ft| ≤ μ fn
+        for i in range(3):
+            ft_trial[c, i] = fr[i] - kt * (dd[i] - n[i] * ndd)
+        tr = ft_trial[c]
+        trial_norm = np.sqrt(tr[0] * tr[0] + tr[1] * tr[1] + tr[2] * tr[2])
+        limit = mu * fn[c]
+        slides = trial_norm > limit
+        scale = limit / trial_norm if slides and trial_norm > 0 else 1.0
+        for i in range(3):
+            ft[c, i] = tr[i] * scale
+        if slides and kt > 0:
+            slip[c] = (trial_norm - limit) / kt
+
+        # consistent tangent D (df = −D Δd): normal kn n nᵀ; sticking kt P; sliding loses
+        # the tangential stiffness along the slip direction and couples ft to fn through μ.
+        # Touching but unloaded contacts (fn = 0) "slide" at any tangential trial; their
+        # consistent tangent would drop kt and leave rotations without stiffness on the
+        # very first iteration from the stress-free state. Use the sticking tangent there:
+        # only Newton's path changes, the residual (and so the equilibrium) stays exact.
+        Dc = D[c]
+        if slides and fn[c] > 0:
+            sliding[c] = True
+            ratio = limit / trial_norm if trial_norm > 0 else 0.0
+            for i in range(3):
+                that[i] = tr[i] / trial_norm if trial_norm > 0 else 0.0
+            for i in range(3):
+                for j in range(3):
+                    P = (1.0 if i == j else 0.0) - n[i] * n[j]
+                    Dc[i, j] = (
+                        kn * n[i] * n[j]
+                        + mu * kn * that[i] * n[j]
+                        + kt * ratio * (P - that[i] * that[j])
+                    )
+        else:
+            for i in range(3):
+                for j in range(3):
+                    P = (1.0 if i == j else 0.0) - n[i] * n[j]
+                    Dc[i, j] = kn * n[i] * n[j] + kt * P
+        if not small:
+            geo[c] = fn[c] / dist[c]  # rotating-normal stiffness (none in small geometry)
+    return normal, branch, dist, overlap, active, fn, ft, ft_trial, sliding, slip, D, geo
+
+
+@njit(cache=True, inline="always")
+def _rotate_to(v, a, b):
+    """In place: rotate_to for one vector (the smallest rotation taking unit a onto b)."""
+    x0, x1, x2 = a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+    s = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    if s > 1e-300:
+        c = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+        _rodrigues(v, x0 / s, x1 / s, x2 / s, c, s)
+
+
+@njit(cache=True, inline="always")
+def _rotate_about(v, axis, angle):
+    """In place: Rodrigues rotation of v about the unit axis by angle."""
+    _rodrigues(v, axis[0], axis[1], axis[2], np.cos(angle), np.sin(angle))
+
+
+@njit(cache=True, inline="always")
+def _rodrigues(v, u0, u1, u2, c, s):
+    """In place: v c + (u × v) s + u (u·v)(1 − c) for the unit axis u."""
+    v0, v1, v2 = v[0], v[1], v[2]
+    uv = u0 * v0 + u1 * v1 + u2 * v2
+    v[0] = v0 * c + (u1 * v2 - u2 * v1) * s + u0 * uv * (1.0 - c)
+    v[1] = v1 * c + (u2 * v0 - u0 * v2) * s + u1 * uv * (1.0 - c)
+    v[2] = v2 * c + (u0 * v1 - u1 * v0) * s + u2 * uv * (1.0 - c)

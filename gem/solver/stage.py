@@ -307,10 +307,9 @@ class StageProblem:
         """d[R; G]/dz: −TᵀKT on the free rows; TᵀKT − target·dW/dε on the stress rows."""
         t = time.perf_counter()
         nf = self.dofs.n_free
-        Kc = assembly.contact_stiffness(state.contacts, self.dofs.rotations)
         _, dW = weights(self.model, state.strain, self.settings.small)
         block = -self.target[:, None] * dW
-        values = self.pattern.values(Kc, block)
+        values = self.pattern.stiffness_values(state.contacts, self.dofs.rotations, block)
         if self.strain_control.any():
             # a strain-controlled row is ε_k − target (scaled): zero it, unit diagonal
             controlled = nf + np.flatnonzero(self.strain_control)
