@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 
 
 @dataclass
@@ -120,6 +121,26 @@ def _contact_forces(fn, normal, ft, rotations):
     return fc
 
 
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a·b + c with a single rounding (llvm.fma)."""
+
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+
+    return types.float64(types.float64, types.float64, types.float64), codegen
+
+
+@njit(cache=True, inline="always")
+def _dot_fma(a0, a1, a2, b0, b1, b2):
+    """a·b as the batched matmul it replaces computes it: numpy's stacked ``@`` calls
+    OpenBLAS dgemm per contact, whose kernels here (SkylakeX) accumulate k = 0, 1, 2 with
+    fused multiply-adds. Matching it bit for bit keeps the Newton path of the committed
+    reference runs: fcc14's symmetric contacts reach the Coulomb limit together, and a
+    Jacobian differing in the last bits changes which of them slide first (make verify)."""
+    return _fma(a2, b2, _fma(a1, b1, a0 * b0))
+
+
 @njit(cache=True, inline="always")
 def _block(K, n, D, geo, rotations, N, DN):
     """K (12,12) ← the contact block Kc of one contact, from B = [−I, N, I, N] written out:
@@ -130,8 +151,9 @@ def _block(K, n, D, geo, rotations, N, DN):
               [−M,   DN,  M,   DN],
               [−NᵀM, NᵀDN, NᵀM, NᵀDN]]     (rotation rows and columns 0 without rotations).
 
-    N and DN are (3,3) scratch arrays of the caller (no allocation per contact). Products
-    are summed in the order of the batched matmuls Bᵀ (D B) − Bᵀ ((geo P) B_t) they replace.
+    Each entry is rounded as in Bᵀ (D B) − Bᵀ ((geo P) B_t) by batched matmuls (the ±1
+    and 0 entries of B are exact): products over k by :func:`_dot_fma`, NᵀM as NᵀD − NᵀG.
+    N and DN are (3,3) scratch arrays of the caller (no allocation per contact).
     """
     N[0, 0], N[0, 1], N[0, 2] = 0.0, -n[2], n[1]
     N[1, 0], N[1, 1], N[1, 2] = n[2], 0.0, -n[0]
@@ -144,15 +166,16 @@ def _block(K, n, D, geo, rotations, N, DN):
         return
     for i in range(3):
         for j in range(3):
-            DN[i, j] = D[i, 0] * N[0, j] + D[i, 1] * N[1, j] + D[i, 2] * N[2, j]
-    for i in range(3):
-        for j in range(3):
-            NtD = N[0, i] * D[0, j] + N[1, i] * D[1, j] + N[2, i] * D[2, j]
-            NtG = 0.0
-            for k in range(3):
-                NtG += N[k, i] * (geo * ((1.0 if k == j else 0.0) - n[k] * n[j]))
+            DN[i, j] = _dot_fma(D[i, 0], D[i, 1], D[i, 2], N[0, j], N[1, j], N[2, j])
+    for j in range(3):
+        G0 = geo * ((1.0 if j == 0 else 0.0) - n[0] * n[j])
+        G1 = geo * ((1.0 if j == 1 else 0.0) - n[1] * n[j])
+        G2 = geo * ((1.0 if j == 2 else 0.0) - n[2] * n[j])
+        for i in range(3):
+            NtD = _dot_fma(N[0, i], N[1, i], N[2, i], D[0, j], D[1, j], D[2, j])
+            NtG = _dot_fma(N[0, i], N[1, i], N[2, i], G0, G1, G2)
             NtM = NtD - NtG
-            NtDN = N[0, i] * DN[0, j] + N[1, i] * DN[1, j] + N[2, i] * DN[2, j]
+            NtDN = _dot_fma(N[0, i], N[1, i], N[2, i], DN[0, j], DN[1, j], DN[2, j])
             dn = DN[i, j]
             K[i, 3 + j], K[i, 9 + j], K[6 + i, 3 + j], K[6 + i, 9 + j] = -dn, -dn, dn, dn
             K[3 + i, j], K[3 + i, 6 + j], K[9 + i, j], K[9 + i, 6 + j] = -NtM, NtM, -NtM, NtM

@@ -169,7 +169,7 @@ def _contact_law(
             for i in range(3):
                 branch[c, i] = l0[i]
                 n[i] = l0[i] / dist0
-            overlap[c] = (rsum - dist0) - (n[0] * du[0] + n[1] * du[1] + n[2] * du[2])
+            overlap[c] = (rsum - dist0) - _dot(n, du)
             dist[c] = rsum - overlap[c]
         else:
             for i in range(3):
@@ -179,8 +179,8 @@ def _contact_law(
             for i in range(3):
                 n[i] = bl[i] / dist[c]
             # |l0 + du| − |l0| without cancellation: (2 l0·du + |du|²)/(|l| + |l0|)
-            l0du = l0[0] * du[0] + l0[1] * du[1] + l0[2] * du[2]
-            dudu = du[0] * du[0] + du[1] * du[1] + du[2] * du[2]
+            l0du = _dot(l0, du)
+            dudu = _dot(du, du)
             overlap[c] = (rsum - dist0) - (2.0 * l0du + dudu) / (dist[c] + dist0)
         normal[c] = n
         active[c] = overlap[c] >= -touch_tol * rsum
@@ -196,7 +196,7 @@ def _contact_law(
             dd[0] = dd[0] + (n[1] * ta[2] - n[2] * ta[1]) + (n[1] * tb[2] - n[2] * tb[1])
             dd[1] = dd[1] + (n[2] * ta[0] - n[0] * ta[2]) + (n[2] * tb[0] - n[0] * tb[2])
             dd[2] = dd[2] + (n[0] * ta[1] - n[1] * ta[0]) + (n[0] * tb[1] - n[1] * tb[0])
-        ndd = n[0] * dd[0] + n[1] * dd[1] + n[2] * dd[2]
+        ndd = _dot(n, dd)
 
         # the old tangential force carried with the contact frame
         for i in range(3):
@@ -207,11 +207,11 @@ def _contact_law(
                 # twist of the contact frame about n by the mean spin of the two spheres
                 ta, tb = theta[a], theta[b]
                 spin = 0.5 * (
-                    (ta[0] * n[0] + ta[1] * n[1] + ta[2] * n[2]) / radius[a]
-                    + (tb[0] * n[0] + tb[1] * n[1] + tb[2] * n[2]) / radius[b]
+                    _dot(ta, n) / radius[a]
+                    + _dot(tb, n) / radius[b]
                 )
                 _rotate_about(fr, n, spin)
-            nfr = n[0] * fr[0] + n[1] * fr[1] + n[2] * fr[2]
+            nfr = _dot(n, fr)
             for i in range(3):
                 fr[i] = fr[i] - n[i] * nfr
 
@@ -264,7 +264,7 @@ def _rotate_to(v, a, b):
     x0, x1, x2 = a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
     s = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
     if s > 1e-300:
-        c = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+        c = _dot(a, b)
         _rodrigues(v, x0 / s, x1 / s, x2 / s, c, s)
 
 
@@ -278,7 +278,18 @@ def _rotate_about(v, axis, angle):
 def _rodrigues(v, u0, u1, u2, c, s):
     """In place: v c + (u × v) s + u (u·v)(1 − c) for the unit axis u."""
     v0, v1, v2 = v[0], v[1], v[2]
-    uv = u0 * v0 + u1 * v1 + u2 * v2
+    uv = (u0 * v0 + u2 * v2) + u1 * v1  # as _dot
     v[0] = v0 * c + (u1 * v2 - u2 * v1) * s + u0 * uv * (1.0 - c)
     v[1] = v1 * c + (u2 * v0 - u0 * v2) * s + u1 * uv * (1.0 - c)
     v[2] = v2 * c + (u0 * v1 - u1 * v0) * s + u2 * uv * (1.0 - c)
+
+
+@njit(cache=True, inline="always")
+def _dot(a, b):
+    """a·b of two 3-vectors, summed as ``np.einsum("ij,ij->i")`` sums them here (SIMD
+    lanes: (a0 b0 + a2 b2) + a1 b1), the vectorised code the reference runs were made with.
+    Not cosmetic: fcc14's symmetric contacts reach the Coulomb limit together, and with the
+    plain left-to-right sum their last-bit differences change which of them slide first
+    (make verify: slip groups and strains of fcc14 beyond the round-off tolerances).
+    Norms stay left to right, as np.linalg.norm sums them."""
+    return (a[0] * b[0] + a[2] * b[2]) + a[1] * b[1]
