@@ -206,10 +206,7 @@ def _contact_law(
             if rotations:
                 # twist of the contact frame about n by the mean spin of the two spheres
                 ta, tb = theta[a], theta[b]
-                spin = 0.5 * (
-                    _dot(ta, n) / radius[a]
-                    + _dot(tb, n) / radius[b]
-                )
+                spin = 0.5 * (_dot(ta, n) / radius[a] + _dot(tb, n) / radius[b])
                 _rotate_about(fr, n, spin)
             nfr = _dot(n, fr)
             for i in range(3):
