@@ -97,7 +97,7 @@ def contact_stiffness(state, rotations: bool) -> np.ndarray:
     return _contact_stiffness(state.normal, state.D, state.geo, rotations)
 
 
-# Compiled kernels (docs/decisions.md, "numba for the contact kernel"): per contact the work
+# Compiled kernels (docs/decisions.md §6, "numba for the contact kernel"): per contact the work
 # is a few hundred flops, and as batched numpy it was mostly call overhead and (m,12,12)
 # temporaries. One loop over the contacts, and the scatter loops of ReducedPattern in the
 # order np.bincount sums, so the sums are the same.

@@ -137,7 +137,10 @@ def _contact_law(
 
     Compiled because the arithmetic per contact is a few hundred flops: as whole-array
     numpy it cost ~0.5 ms per call at 300 contacts, almost all of it call overhead of some
-    sixty small array operations (docs/decisions.md, "numba for the contact kernel").
+    sixty small array operations (docs/decisions.md §6, "numba for the contact kernel").
+    Every operation rounds as in that numpy code (dot products by :func:`_dot`), so the
+    results are bit for bit the same. Open pairs get normal, branch, distance and overlap
+    only; their forces, D and geo stay 0.
     """
     m = pairs.shape[0]
     normal = np.zeros((m, 3))
