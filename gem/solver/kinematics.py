@@ -98,7 +98,6 @@ def evaluate(
     *,
     small: bool,
     rotations: bool = True,
-    status: np.ndarray | None = None,
 ) -> ContactState:
     """Forces of all candidate pairs for a trial configuration.
 
@@ -108,16 +107,9 @@ def evaluate(
     small-displacement analysis — normals, branches and distances stay the reference
     ones and the overlap changes by −n·(u_B − u_A).
 
-    ``status`` (m,) int8, optional: 0 = the Coulomb test decides (the contact law), 1 = held
-    sticking, 2 = held sliding (|ft| = μ fn along the trial direction, whatever the trial's
-    size) — for the fixed-status solve of :mod:`gem.solver.stage`, whose answer is then
-    checked against the law itself.
-
     The contact law itself is :func:`_contact_law`, one compiled loop over the pairs.
     """
     f64 = np.float64
-    if status is None:
-        status = np.zeros(len(pairs), np.int8)
     out = _contact_law(
         np.ascontiguousarray(pairs, np.int64),
         np.ascontiguousarray(radius, f64),
@@ -133,28 +125,13 @@ def evaluate(
         float(law.touch_tol),
         bool(small),
         bool(rotations),
-        np.ascontiguousarray(status, np.int8),
     )
     return ContactState(*out)
 
 
 @njit(cache=True)
 def _contact_law(
-    pairs,
-    radius,
-    ref_pos,
-    u,
-    disp,
-    theta,
-    ft_old,
-    n_old,
-    kn,
-    kt,
-    mu,
-    touch_tol,
-    small,
-    rotations,
-    status,
+    pairs, radius, ref_pos, u, disp, theta, ft_old, n_old, kn, kt, mu, touch_tol, small, rotations
 ):
     """The contact law of :func:`evaluate`, pair by pair (returns the ContactState fields).
 
@@ -244,7 +221,7 @@ def _contact_law(
         tr = ft_trial[c]
         trial_norm = np.sqrt(tr[0] * tr[0] + tr[1] * tr[1] + tr[2] * tr[2])
         limit = mu * fn[c]
-        slides = trial_norm > limit if status[c] == 0 else status[c] == 2
+        slides = trial_norm > limit
         scale = limit / trial_norm if slides and trial_norm > 0 else 1.0
         for i in range(3):
             ft[c, i] = tr[i] * scale

@@ -15,7 +15,7 @@ contact closes outside it, and the snap-through test.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -212,10 +212,8 @@ class StageProblem:
         target: np.ndarray,
         strain_control: np.ndarray | None = None,
         target_strain: np.ndarray | None = None,
-        status: np.ndarray | None = None,
     ):
         self.model, self.settings, self.dofs, self.eq = model, settings, ws.dofs, eq
-        self.status = status  # (m,) int8 held stick (1) / slide (2) statuses; None: the law
         self.pairs, self.target, self.linear, self.timing = pairs, target, ws.linear, ws.timing
         self.ft_old, self.n_old = carry_history(eq, pairs, model.n)
         self.pattern = ws.pattern(pairs)
@@ -262,7 +260,6 @@ class StageProblem:
             self.n_old,
             small=self.settings.small,
             rotations=self.dofs.rotations,
-            status=self.status,
         )
         if self.silent is not None and self.silent.any():
             m = self.silent
@@ -331,8 +328,6 @@ class StageProblem:
         """Same candidate list (pattern) and same stick/slip/open status of every contact."""
         cs = state.contacts
         status = cs.active.astype(np.int8) + 2 * cs.sliding.astype(np.int8)
-        if self.status is not None:
-            status = status + 4 * self.status
         return b"%d:" % self.pattern.serial + status.tobytes() + self.strain_control.tobytes()
 
     def limit_step(self, z, dz):
@@ -351,49 +346,6 @@ class StageProblem:
 
 
 MAX_CANDIDATE_EXTENSIONS = 50
-
-
-FIXED_STATUS_ROUNDS = 8
-
-
-def solve_fixed_status(prob: StageProblem, failed, opts, ws: Workspace):
-    """Newton that stalled, typically cycling between stick and slide at contacts sitting at
-    the Coulomb limit (the residual is only piecewise smooth there): solve again with every
-    loaded contact held in the status of the last trial — a smooth problem — and check the
-    answer against the contact law itself; contacts whose held status the law contradicts
-    (a held stick beyond μ fn, a held slide with negative slip) change status and the
-    solve is repeated (an active-set iteration). Accepted only when the law's own
-    residual meets the tolerance, so the equilibrium is exact as any other; otherwise the
-    first failure stands. Returns a newton result (``iterations`` over all rounds)."""
-    state = failed.state
-    spent = 0
-    for _round in range(FIXED_STATUS_ROUNDS):
-        cs = state.contacts
-        loaded = cs.active & (cs.fn > 0)
-        status = np.where(loaded, np.where(cs.sliding, 2, 1), 0).astype(np.int8)
-        held = StageProblem(
-            prob.model,
-            prob.settings,
-            ws,
-            prob.eq,
-            prob.pairs,
-            prob.target,
-            prob.strain_control,
-            prob.target_strain,
-            status,
-        )
-        res = newton.solve(held, failed.z, opts, ws.linear)
-        spent += res.iterations
-        if not res.converged:
-            break
-        state = prob.evaluate(res.z)  # the contact law at the held-status equilibrium
-        if state.norm <= opts.tolerance:
-            ws.linear.key = None  # the kept factor belongs to the held-status tangent
-            return newton.NewtonResult(
-                True, res.z, state, spent, state.norm, "", res.first_step, res.history
-            )
-        # the law's statuses at this point are the next guess
-    return replace(failed, converged=False, iterations=spent)
 
 
 def solve_stage(
@@ -427,12 +379,6 @@ def solve_stage(
         res = newton.solve(prob, prob.initial_guess(), opts, ws.linear)
         iterations += res.iterations
         ws.timing.iterations += res.iterations
-        if not res.converged and res.reason.startswith("no convergence"):
-            held = solve_fixed_status(prob, res, opts, ws)
-            iterations += held.iterations
-            ws.timing.iterations += held.iterations
-            if held.converged:
-                res = held
         if not res.converged:
             return StageResult(
                 False,
