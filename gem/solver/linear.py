@@ -4,12 +4,20 @@ solve").
 - up to ``DENSE_UP_TO`` unknowns: dense LU (LAPACK getrf/getrs). On random141 (201
   unknowns) one factor + solve costs about as much as SuperLU's, without the sparse
   bookkeeping, and the system is assembled straight into a dense array.
-- above: PARDISO (pypardiso, MKL) with its fill-reducing nested-dissection ordering. The
-  consistent sliding tangent is unsymmetric, so the factorisation is LU (mtype 11).
-  Measured on 11k-sphere contact stiffnesses (Z ≈ 6): PARDISO 4.5–11 s, CHOLMOD with
+- above: PARDISO (MKL, called through pypardiso's library handle: :class:`Pardiso`) with
+  its fill-reducing nested-dissection ordering. The consistent sliding tangent is
+  unsymmetric, so the factorisation is LU (mtype 11), without the weighted matching
+  (iparm 13: the stage Jacobian is a stiffness, its diagonal dominates) and with the
+  symbolic analysis (ordering) kept while the sparsity pattern (the candidate list) stays
+  the same: random10k (44 475 unknowns) 4.1 s → 1.4 s per factorisation. Measured on
+  11k-sphere contact stiffnesses (Z ≈ 6): PARDISO 4.5–11 s (defaults), CHOLMOD with
   reference BLAS 166 s, SuperLU > 240 s. Without pypardiso: SuperLU (slow at 10⁴ spheres).
 
-A factorisation is kept: :meth:`LinearSolver.solve_again` back-substitutes with it.
+A factorisation is kept: :meth:`LinearSolver.solve_again` back-substitutes with it, and
+:meth:`LinearSolver.solve_near` solves a *different* Jacobian of the same pattern (a few
+contact statuses changed) by GMRES preconditioned with it, refactorising only when the
+Krylov iteration does not reach ``KRYLOV_RTOL`` within the iterations a factorisation
+would cost (docs/model.md, "GEM stage solve"). Dense systems always refactorise.
 Singular systems (a zero-energy mode, e.g. a sphere spinning about the line of two
 opposite contacts) get a tiny diagonal shift; only Newton's path changes, the equilibrium
 is judged on the unshifted residual.
@@ -26,6 +34,9 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 DENSE_UP_TO = 1500  # unknowns
+KRYLOV_RTOL = 1e-8  # relative true residual |J x − b| / |b| a Krylov solve must reach
+KRYLOV_MIN_ITER, KRYLOV_MAX_ITER = 8, 60  # iteration budget bounds (see solve_near)
+KRYLOV_BUDGET = 0.75  # GMRES iterations allowed: this × (factorisation / back-substitution)
 
 
 def single_blas_thread(kind: str):
@@ -56,6 +67,110 @@ def choose(size: int, requested: str = "auto") -> str:
     return "pardiso" if pardiso_available() else "superlu"
 
 
+class _Stalled(Exception):
+    """GMRES will not reach the tolerance within its budget."""
+
+
+class Pardiso:
+    """MKL PARDISO LU (mtype 11) with the analysis kept per sparsity pattern.
+
+    Takes CSC matrices as the scatter builds them (read as CSR of Aᵀ, solved transposed:
+    no format conversion) and keeps the 1-based index arrays of the analysed pattern, so a
+    refactorisation of new values on the same pattern is phase 22 only."""
+
+    def __init__(self):
+        import pypardiso
+
+        self._lib = pypardiso.PyPardisoSolver(mtype=11)  # finds and loads mkl_rt
+        self.pt = np.zeros(64, np.int64)
+        self.iparm = np.zeros(64, np.int32)
+        ip = self.iparm  # 0-based here; the MKL manual's iparm(k) is ip[k-1]
+        ip[0] = 1  # no solver defaults
+        ip[1] = 2  # METIS nested dissection
+        ip[7] = 0  # iterative refinement (2 steps) only after perturbed pivots
+        ip[9] = 13  # pivot perturbation 1e-13
+        ip[10] = 1  # scaling
+        ip[11] = 2  # CSC given as CSR of the transpose: solve Aᵀ x = b for that matrix
+        ip[12] = 0  # no weighted matching
+        ip[17] = -1  # report nnz(LU)
+        self.n = 0
+        self._ia = self._ja = None
+        self._pattern = None  # (indptr, indices) analysed
+        self._data = None
+        self.analyses = 0
+
+    def _call(self, phase, data, b=None):
+        import ctypes
+
+        n = self.n
+        b = np.zeros(n) if b is None else np.asfortranarray(b, float)
+        x = np.zeros_like(b)
+        err = ctypes.c_int32(0)
+        i32 = ctypes.POINTER(ctypes.c_int32)
+        f64 = ctypes.POINTER(ctypes.c_double)
+        self._lib._mkl_pardiso(
+            self.pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
+            ctypes.byref(ctypes.c_int32(1)),
+            ctypes.byref(ctypes.c_int32(1)),
+            ctypes.byref(ctypes.c_int32(11)),
+            ctypes.byref(ctypes.c_int32(phase)),
+            ctypes.byref(ctypes.c_int32(n)),
+            data.ctypes.data_as(f64),
+            self._ia.ctypes.data_as(i32),
+            self._ja.ctypes.data_as(i32),
+            np.zeros(1, np.int32).ctypes.data_as(i32),
+            ctypes.byref(ctypes.c_int32(1 if b.ndim == 1 else b.shape[1])),
+            self.iparm.ctypes.data_as(i32),
+            ctypes.byref(ctypes.c_int32(0)),
+            b.ctypes.data_as(f64),
+            x.ctypes.data_as(f64),
+            ctypes.byref(err),
+        )
+        if err.value != 0:
+            raise RuntimeError(f"PARDISO error {err.value} in phase {phase}")
+        return x
+
+    def same_pattern(self, A) -> bool:
+        if self._pattern is None or A.shape[0] != self.n:
+            return False
+        indptr, indices = self._pattern
+        return (A.indptr is indptr and A.indices is indices) or (
+            np.array_equal(A.indptr, indptr) and np.array_equal(A.indices, indices)
+        )
+
+    def factorize(self, A) -> None:
+        A = sp.csc_matrix(A)
+        A.sort_indices()
+        if not self.same_pattern(A):
+            self.release()
+            self.n = A.shape[0]
+            self._ia = (A.indptr + 1).astype(np.int32)
+            self._ja = (A.indices + 1).astype(np.int32)
+            self._pattern = (A.indptr, A.indices)
+            self._data = np.ascontiguousarray(A.data, float)
+            self._call(11, self._data)
+            self.analyses += 1
+        self._data = np.ascontiguousarray(A.data, float)
+        self._call(22, self._data)
+
+    def solve(self, b) -> np.ndarray:
+        return self._call(33, self._data, b)
+
+    def release(self) -> None:
+        if self._pattern is not None:
+            try:
+                self._call(-1, self._data)
+            except RuntimeError:
+                pass
+        self._pattern = None
+
+    def __del__(self):
+        try:
+            self.release()
+        except Exception:
+            pass
+
+
 class LinearSolver:
     """Factor-and-solve with counters (factorisations, solves, seconds) for meta["timing"]."""
 
@@ -68,6 +183,12 @@ class LinearSolver:
         self._factor = None
         self._pardiso = None
         self.key = None  # what the kept factorisation was computed for (set by the caller)
+        self.krylov = kind != "lapack-lu"  # solve_near may use GMRES with the kept factor
+        self.krylov_solves = 0  # solves answered by GMRES with the kept factor
+        self.krylov_iterations = 0
+        self.krylov_fallbacks = 0  # GMRES gave up: refactorised
+        self.factor_s = 0.0  # time of the last factorisation (sets the GMRES budget)
+        self.back_s = 0.0  # time of the last back-substitution
 
     @property
     def dense(self) -> bool:
@@ -82,14 +203,10 @@ class LinearSolver:
                 return None
             return lu
         if self.kind == "pardiso":
-            import pypardiso
-
             if self._pardiso is None:
-                self._pardiso = pypardiso.PyPardisoSolver(mtype=11)
-                self._pardiso.set_statistical_info_off()
-            A = sp.csr_matrix(J)
-            self._pardiso.factorize(A)
-            return A
+                self._pardiso = Pardiso()
+            self._pardiso.factorize(J)
+            return self._pardiso
         try:
             return spla.splu(sp.csc_matrix(J))
         except RuntimeError:
@@ -99,7 +216,7 @@ class LinearSolver:
         if self.kind == "lapack-lu":
             return sla.lu_solve(factor, rhs, check_finite=False)
         if self.kind == "pardiso":
-            return self._pardiso.solve(factor, rhs)
+            return factor.solve(rhs)
         return factor.solve(rhs)
 
     def solve(self, J, rhs) -> np.ndarray | None:
@@ -115,10 +232,94 @@ class LinearSolver:
                 factor = self._factorise(J + shift * eye)
             self.factorizations += 1
             self._factor = factor
+            self._pattern_of_factor = None if self.dense else (J.shape, J.indptr, J.indices)
+            self.factor_s = time.perf_counter() - t
             if factor is None:
                 return None
             self.solves += 1
-            return self._back(factor, rhs)
+            t1 = time.perf_counter()
+            x = self._back(factor, rhs)
+            self.back_s = time.perf_counter() - t1
+            return x
+        finally:
+            self.solve_s += time.perf_counter() - t
+
+    def _same_pattern(self, J) -> bool:
+        kept = getattr(self, "_pattern_of_factor", None)
+        if kept is None or self.dense or J.shape != kept[0]:
+            return False
+        return (J.indptr is kept[1] and J.indices is kept[2]) or (
+            np.array_equal(J.indptr, kept[1]) and np.array_equal(J.indices, kept[2])
+        )
+
+    def solve_near(self, J, rhs, key=None) -> np.ndarray | None:
+        """Solve J x = rhs for a Jacobian close to the kept factor's (same pattern, a few
+        contact statuses changed): GMRES on J M⁻¹ (right preconditioning, so its residual
+        is the true one) with M the kept factor, accepted when |J x − rhs| ≤ KRYLOV_RTOL
+        |rhs|. Iteration budget: what a factorisation costs in back-substitutions (KRYLOV_BUDGET
+        of it), within [KRYLOV_MIN_ITER, KRYLOV_MAX_ITER]; abandoned as soon as the rate so far
+        would need more than 1.5 budgets. Otherwise (or without a kept sparse
+        factor of this pattern) factor J, which then becomes the kept one, for ``key``."""
+        if self.krylov and self._factor is not None and self._same_pattern(J):
+            x = self._krylov(J, rhs)
+            if x is not None:
+                return x
+            self.krylov_fallbacks += 1
+        self.key = key
+        return self.solve(J, rhs)
+
+    def _krylov(self, J, rhs):
+        t = time.perf_counter()
+        try:
+            b = np.asarray(rhs, float)
+            bnorm = np.linalg.norm(b)
+            if bnorm == 0.0:
+                return np.zeros_like(b)
+            per = max(self.back_s, 1e-6)
+            budget = KRYLOV_BUDGET * self.factor_s / per
+            budget = int(np.clip(budget, KRYLOV_MIN_ITER, KRYLOV_MAX_ITER))
+            factor, n = self._factor, J.shape[0]
+            count = [0]
+
+            def precond(v):
+                count[0] += 1
+                return self._back(factor, v)
+
+            op = spla.LinearOperator((n, n), matvec=lambda v: J @ precond(v), dtype=float)
+            seen = [0]
+
+            def give_up_early(rel):
+                # geometric rate so far: would the tolerance be reached within the budget?
+                seen[0] += 1
+                k = seen[0]
+                if k >= 4 and rel > 0.0:
+                    rate = rel ** (1.0 / k)
+                    if rate >= 1.0 or np.log(0.5 * KRYLOV_RTOL) / np.log(rate) > 1.5 * budget:
+                        raise _Stalled
+
+            try:
+                y, _info = spla.gmres(
+                    op,
+                    b,
+                    rtol=0.5 * KRYLOV_RTOL,
+                    atol=0.0,
+                    restart=budget,
+                    maxiter=1,
+                    callback=give_up_early,
+                    callback_type="pr_norm",
+                )
+            except _Stalled:
+                self.solves += count[0]
+                self.krylov_iterations += count[0]
+                return None
+            x = precond(y)
+            self.solves += count[0]
+            self.krylov_iterations += count[0]
+            res = np.linalg.norm(J @ x - b)
+            if not np.all(np.isfinite(x)) or res > KRYLOV_RTOL * bnorm:
+                return None
+            self.krylov_solves += 1
+            return x
         finally:
             self.solve_s += time.perf_counter() - t
 

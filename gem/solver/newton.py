@@ -14,7 +14,10 @@ Modified Newton (``reuse_factor``): while the key stays the one of the factorisa
 kept by the linear solver — across iterations *and* calls — a step is one
 back-substitution with that factor; it is kept when the residual falls by
 ``contraction`` at least, otherwise the Jacobian is assembled and factorised afresh.
-So a stage whose contact statuses do not change costs a few back-substitutions.
+So a stage whose contact statuses do not change costs a few back-substitutions. When
+the key differs, the Jacobian is assembled and handed to ``linear.solve_near`` if the
+solver has it (gem.solver.linear: GMRES preconditioned with the kept sparse factor, a
+refactorisation only when that stalls), else factorised.
 
 The solver returns the last state, so the caller never recomputes it.
 """
@@ -81,8 +84,14 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
                     z, state = z + dz, trial
                     it += 1
                     continue
-        linear.key = key
-        dz = linear.solve(problem.jacobian(z, state), -state.residual)
+        J = problem.jacobian(z, state)
+        if hasattr(linear, "solve_near"):
+            # a sparse kept factor of the same pattern preconditions GMRES on J; it
+            # refactorises (and records the key) only when that does not converge
+            dz = linear.solve_near(J, -state.residual, key)
+        else:
+            linear.key = key
+            dz = linear.solve(J, -state.residual)
         if dz is None or not np.all(np.isfinite(dz)):
             return NewtonResult(False, z, state, it, r, "singular stiffness", first, history)
         dz = problem.limit_step(z, dz)

@@ -19,4 +19,8 @@ class Settings:
     linear_solver: str = "auto"  # see gem.solver.linear.choose
     path_tolerance: float = 0.0  # largest slip-direction turn (rad) per sub-step; 0: off
     reuse_factor: bool = True  # modified Newton while contact statuses do not change
+    # Newton's tangent of a sliding contact gets this × kt across the normal while statuses
+    # change (docs/model.md, "GEM stage solve"); None: SLIDING_STIFFNESS for systems
+    # solved sparse (above gem.solver.linear.DENSE_UP_TO unknowns), 0 for dense ones
+    sliding_stiffness: float | None = None
     deadline: float | None = None  # time.monotonic() at which to give up

@@ -227,6 +227,11 @@ class StageProblem:
         # out of the model until it rejoins (path.py), so the rest stays in exact balance
         frozen = ws.frozen
         self.silent = frozen[pairs].any(axis=1) if frozen is not None and frozen.any() else None
+        # Newton's tangent of sliding contacts (newton_contacts)
+        beta = settings.sliding_stiffness
+        if beta is None:
+            beta = 0.0 if ws.linear.dense else SLIDING_STIFFNESS
+        self.sliding_stiffness, self._beta, self._last_status = float(beta), 0.0, None
 
     def initial_guess(self) -> np.ndarray:
         z = np.zeros(self.dofs.size)
@@ -307,7 +312,7 @@ class StageProblem:
         """d[R; G]/dz: −TᵀKT on the free rows; TᵀKT − target·dW/dε on the stress rows."""
         t = time.perf_counter()
         nf = self.dofs.n_free
-        Kc = assembly.contact_stiffness(state.contacts, self.dofs.rotations)
+        Kc = assembly.contact_stiffness(self.newton_contacts(state), self.dofs.rotations)
         _, dW = weights(self.model, state.strain, self.settings.small)
         block = -self.target[:, None] * dW
         values = self.pattern.values(Kc, block)
@@ -323,6 +328,32 @@ class StageProblem:
         J = self.pattern.dense(values) if self.linear.dense else self.pattern.sparse(values)
         self.timing.assemble_s += time.perf_counter() - t
         return J
+
+    def newton_contacts(self, state: StageState) -> kinematics.ContactState:
+        """The contact tangents Newton uses: the consistent ones, except that a sliding
+        contact keeps β·kt of tangential stiffness (β = ``sliding_stiffness``) while the
+        contact statuses change; β falls tenfold at every Jacobian whose statuses equal the
+        last one's and is 0 once below 1e-6 of its start (then Newton is exact again).
+        Only Newton's path changes: the residual, so the equilibrium, is untouched. Why:
+        a sphere whose contacts slide has (nearly) no stiffness in the slip directions, and
+        its huge step, scaled down by limit_step, stalls every other sphere (random10k's
+        first consolidation stage: no convergence in 40 iterations at any of 5 sub-steps)."""
+        cs = state.contacts
+        beta0 = self.sliding_stiffness
+        if beta0 <= 0.0 or not cs.sliding.any():
+            return cs
+        status = cs.active.astype(np.int8) + 2 * cs.sliding.astype(np.int8)
+        same = self._last_status is not None and np.array_equal(status, self._last_status)
+        self._beta = 0.1 * self._beta if same else beta0
+        self._last_status = status
+        if self._beta < 1e-6 * beta0:
+            return cs
+        n = cs.normal[cs.sliding]
+        D = cs.D.copy()
+        D[cs.sliding] += (self._beta * self.model.law.kt) * (
+            np.eye(3)[None] - n[:, :, None] * n[:, None, :]
+        )
+        return kinematics.ContactState(**{**cs.__dict__, "D": D})
 
     def tangent_key(self, state: StageState) -> bytes:
         """Same candidate list (pattern) and same stick/slip/open status of every contact."""
@@ -346,6 +377,10 @@ class StageProblem:
 
 
 MAX_CANDIDATE_EXTENSIONS = 50
+# β of StageProblem.newton_contacts for sparse systems: random1k's first consolidation
+# stage (0 → 1 kgf/cm²) converges in 13–18 iterations without sub-steps for β = 0.005–0.02
+# (β = 0: 242 iterations, 11 sub-steps; β = 0.002: no convergence; β = 0.5: linear, slow)
+SLIDING_STIFFNESS = 0.01
 
 
 def solve_stage(

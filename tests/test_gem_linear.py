@@ -1,0 +1,159 @@
+"""The sparse stage solves: PARDISO with the analysis kept, GMRES with the kept factor.
+
+Problem: at 10⁴ spheres a factorisation costs seconds and most Newton iterations change the
+status of a few contacts only, so refactorising every time they change dominates a stage.
+Solution (gem.solver.linear): ``solve_near`` solves the new Jacobian by GMRES preconditioned
+with the kept factor and refactorises only when that stalls. Checked here: the Krylov
+answer is the direct one to the Krylov tolerance on a system a few rows off the factor's; a Jacobian
+far from it falls back to a factorisation (still the right answer) which is then kept;
+PARDISO analyses a pattern once; a dense solver never goes near Krylov (bit-identical to
+``solve``); and a random141 path solved with PARDISO (with GMRES) reaches the equilibria the
+dense LU reaches, to the Newton tolerance.
+"""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from gem.core.loadpath import stage_targets
+from gem.core.packing import read_packing
+from gem.core.scene import load_scene
+from gem.engines.gem import scene_path, solver_model, solver_settings, solver_targets
+from gem.solver.linear import KRYLOV_RTOL, LinearSolver, pardiso_available
+from gem.solver.path import make_workspace, run_path
+from tests.conftest import ROOT
+
+SPARSE = ["superlu"] + (["pardiso"] if pardiso_available() else [])
+
+
+def stiffness(n=600, seed=0):
+    """An unsymmetric, diagonally dominant sparse matrix like a stage Jacobian (CSC)."""
+    rng = np.random.default_rng(seed)
+    lap = sp.diags([-1.0, 2.5, -1.0], [-1, 0, 1], shape=(n, n))
+    far = sp.random(n, n, density=4.0 / n, random_state=seed)
+    A = (lap + 0.1 * far + 0.05 * far.T).tocsc()
+    A.sort_indices()
+    return A, rng.standard_normal(n)
+
+
+def perturbed(A, rows, factor=0.5):
+    """Same pattern, a few columns scaled (a few contact statuses changed)."""
+    B = A.copy()
+    for k in rows:
+        B.data[B.indptr[k] : B.indptr[k + 1]] *= factor
+    return B
+
+
+@pytest.mark.parametrize("kind", SPARSE)
+def test_krylov_with_kept_factor_matches_fresh_factorisation(kind):
+    A, b = stiffness()
+    lin = LinearSolver(kind)
+    lin.solve(A, b)
+    B = perturbed(A, [3, 50, 51, 400])
+    x = lin.solve_near(B, b, key=b"new")
+    exact = spla.spsolve(B, b)
+    assert lin.krylov_solves == 1 and lin.krylov_fallbacks == 0
+    assert lin.factorizations == 1  # the old factor was enough
+    assert np.linalg.norm(B @ x - b) <= KRYLOV_RTOL * np.linalg.norm(b)
+    np.testing.assert_allclose(x, exact, rtol=0, atol=1e2 * KRYLOV_RTOL * np.abs(exact).max())
+    assert lin.key is None  # the kept factor is still the one of the first matrix
+
+
+@pytest.mark.parametrize("kind", SPARSE)
+def test_far_jacobian_falls_back_to_factorisation(kind):
+    A, b = stiffness()
+    lin = LinearSolver(kind)
+    lin.solve(A, b)
+    B = A.copy()  # every entry rescaled at random: nothing like A any more
+    B.data *= np.random.default_rng(5).uniform(-3.0, 3.0, B.nnz)
+    x = lin.solve_near(B, b, key=b"far")
+    assert lin.krylov_fallbacks == 1 and lin.factorizations == 2
+    assert lin.key == b"far"  # the new factor is kept, under the new key
+    np.testing.assert_allclose(B @ x, b, atol=1e-10 * np.abs(b).max())
+    # the kept factor is now B's: a back-substitution solves B
+    np.testing.assert_allclose(B @ lin.solve_again(b), b, atol=1e-10 * np.abs(b).max())
+
+
+@pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")
+def test_pardiso_analyses_a_pattern_once():
+    A, b = stiffness()
+    lin = LinearSolver("pardiso")
+    lin.solve(A, b)
+    x = lin.solve(perturbed(A, [7]), b)  # same pattern, new values: phase 22 only
+    np.testing.assert_allclose(perturbed(A, [7]) @ x, b, atol=1e-10 * np.abs(b).max())
+    assert lin._pardiso.analyses == 1
+    C, c = stiffness(seed=1)  # another pattern
+    np.testing.assert_allclose(C @ lin.solve(C, c), c, atol=1e-10 * np.abs(c).max())
+    assert lin._pardiso.analyses == 2
+
+
+def test_dense_solver_never_uses_krylov():
+    A, b = stiffness(200)
+    lin, ref = LinearSolver("lapack-lu"), LinearSolver("lapack-lu")
+    lin.solve(A.toarray(), b)
+    B = perturbed(A, [3]).toarray()
+    x = lin.solve_near(B, b, key=b"k")
+    assert lin.krylov_solves == 0 and lin.factorizations == 2 and lin.key == b"k"
+    assert np.array_equal(x, ref.solve(B, b))
+
+
+@pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")
+def test_random141_path_same_equilibria_with_pardiso_and_krylov():
+    """PARDISO path: GMRES with the kept factor and the sliding stiffness of Newton's
+    tangent (both on by default for sparse systems) against the dense LU path."""
+    scene = load_scene(
+        ROOT / "reference_runs" / "scenes" / "random141.toml",
+        ["loading.iso_increment=0.5", "loading.max_stages=6"],
+    )
+    pk = read_packing(scene.packing_path, touch_tol=scene.data["gem"]["touch_tol"])
+    targets = stage_targets(scene)
+    frozen = np.zeros(pk.n, bool)
+    frozen[pk.rattlers] = True
+
+    def run(kind, **more):
+        settings = replace(solver_settings(scene), linear_solver=kind, **more)
+        ws = make_workspace(solver_model(scene, pk), settings, frozen)
+        outs = [out for out, _m in scene_path(scene, pk, targets, ws)]
+        assert all(o.converged for o in outs), [o.reason for o in outs]
+        return outs, ws
+
+    dense, _ = run("lapack-lu")
+    sparse, ws = run("pardiso")
+    assert ws.linear.kind == "pardiso" and ws.linear.krylov_solves > 0
+    assert len(dense) == len(sparse)
+    for a, b in zip(dense, sparse):
+        ea, eb = a.equilibrium, b.equilibrium
+        scale = np.abs(ea.strain).max()
+        np.testing.assert_allclose(eb.strain, ea.strain, rtol=0, atol=1e-6 * scale)
+        np.testing.assert_allclose(eb.Q, ea.Q, rtol=0, atol=1e-8 * np.abs(ea.Q).max())
+
+
+def test_sliding_stiffness_changes_the_path_not_the_equilibria():
+    """Newton's tangent with β·kt kept on sliding contacts (dense solver, β forced on)
+    reaches the equilibria of the consistent tangent, to the Newton tolerance."""
+    scene = load_scene(
+        ROOT / "reference_runs" / "scenes" / "random141.toml",
+        ["loading.iso_increment=0.5", "loading.max_stages=6"],
+    )
+    pk = read_packing(scene.packing_path, touch_tol=scene.data["gem"]["touch_tol"])
+    targets = stage_targets(scene)
+    frozen = np.zeros(pk.n, bool)
+    frozen[pk.rattlers] = True
+
+    def run(beta):
+        settings = replace(solver_settings(scene), sliding_stiffness=beta)
+        model = solver_model(scene, pk)
+        outs = list(run_path(model, settings, solver_targets(targets), frozen))
+        assert all(o.converged for o in outs), [o.reason for o in outs]
+        return outs
+
+    exact, stiffened = run(None), run(0.01)  # None: 0 for the dense solver
+    assert len(exact) == len(stiffened)
+    for a, b in zip(exact, stiffened):
+        ea, eb = a.equilibrium, b.equilibrium
+        scale = np.abs(ea.strain).max()
+        np.testing.assert_allclose(eb.strain, ea.strain, rtol=0, atol=1e-6 * scale)
+        assert b.residual <= 1e-10
