@@ -271,6 +271,11 @@ def simulate(scene, *, progress: bool | None = None):
             "iterations": ws.timing.iterations,
             "stages": len(rows),
             "patterns_built": ws.patterns_built,
+            # Newton steps solved by GMRES with the kept sparse factor, its iterations
+            # (back-substitutions, also counted in "solves"), and the attempts that stalled
+            "krylov_solves": ws.linear.krylov_solves,
+            "krylov_iterations": ws.linear.krylov_iterations,
+            "krylov_fallbacks": ws.linear.krylov_fallbacks,
         },
         slip_eps=1e-9,
     )
