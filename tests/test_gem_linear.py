@@ -157,3 +157,13 @@ def test_sliding_stiffness_changes_the_path_not_the_equilibria():
         scale = np.abs(ea.strain).max()
         np.testing.assert_allclose(eb.strain, ea.strain, rtol=0, atol=1e-6 * scale)
         assert b.residual <= 1e-10
+
+
+def test_forcing_term():
+    """Eisenstat–Walker choice 2 within [0.1 tol / r, FORCING_MAX]."""
+    from gem.solver.newton import FORCING_MAX, forcing
+
+    assert forcing([1.0], 1e-10) == FORCING_MAX  # first step: loosest
+    assert forcing([1.0, 0.1], 1e-10) == pytest.approx(0.5 * 0.1**2)
+    assert forcing([1.0, 1e-3], 1e-10) == pytest.approx(0.5e-6)  # fast convergence: tight
+    assert forcing([1e-8, 5e-10], 1e-10) == pytest.approx(0.1 * 1e-10 / 5e-10)  # near the end

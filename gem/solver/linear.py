@@ -16,7 +16,7 @@ solve").
 A factorisation is kept: :meth:`LinearSolver.solve_again` back-substitutes with it, and
 :meth:`LinearSolver.solve_near` solves a *different* Jacobian of the same pattern (a few
 contact statuses changed) by GMRES preconditioned with it, refactorising only when the
-Krylov iteration does not reach ``KRYLOV_RTOL`` within the iterations a factorisation
+Krylov iteration does not reach Newton's forcing term within the iterations a factorisation
 would cost (docs/model.md, "GEM stage solve"). Dense systems always refactorise.
 Singular systems (a zero-energy mode, e.g. a sphere spinning about the line of two
 opposite contacts) get a tiny diagonal shift; only Newton's path changes, the equilibrium
@@ -252,23 +252,25 @@ class LinearSolver:
             np.array_equal(J.indptr, kept[1]) and np.array_equal(J.indices, kept[2])
         )
 
-    def solve_near(self, J, rhs, key=None) -> np.ndarray | None:
+    def solve_near(self, J, rhs, key=None, rtol=None) -> np.ndarray | None:
         """Solve J x = rhs for a Jacobian close to the kept factor's (same pattern, a few
         contact statuses changed): GMRES on J M⁻¹ (right preconditioning, so its residual
-        is the true one) with M the kept factor, accepted when |J x − rhs| ≤ KRYLOV_RTOL
-        |rhs|. Iteration budget: what a factorisation costs in back-substitutions (KRYLOV_BUDGET
-        of it), within [KRYLOV_MIN_ITER, KRYLOV_MAX_ITER]; abandoned as soon as the rate so far
-        would need more than 1.5 budgets. Otherwise (or without a kept sparse
-        factor of this pattern) factor J, which then becomes the kept one, for ``key``."""
+        is the true one) with M the kept factor, accepted when |J x − rhs| ≤ rtol |rhs|
+        (Newton's forcing term, gem.solver.newton.forcing; KRYLOV_RTOL when not given, and
+        never tighter). Iteration budget: what a factorisation costs in back-substitutions
+        (KRYLOV_BUDGET of it), within [KRYLOV_MIN_ITER, KRYLOV_MAX_ITER]; abandoned as soon
+        as the rate so far would need more than 1.5 budgets. Otherwise (or without a kept
+        sparse factor of this pattern) factor J, which then becomes the kept one, for
+        ``key``."""
         if self.krylov and self._factor is not None and self._same_pattern(J):
-            x = self._krylov(J, rhs)
+            x = self._krylov(J, rhs, KRYLOV_RTOL if rtol is None else max(rtol, KRYLOV_RTOL))
             if x is not None:
                 return x
             self.krylov_fallbacks += 1
         self.key = key
         return self.solve(J, rhs)
 
-    def _krylov(self, J, rhs):
+    def _krylov(self, J, rhs, rtol):
         t = time.perf_counter()
         try:
             b = np.asarray(rhs, float)
@@ -294,14 +296,14 @@ class LinearSolver:
                 k = seen[0]
                 if k >= 4 and rel > 0.0:
                     rate = rel ** (1.0 / k)
-                    if rate >= 1.0 or np.log(0.5 * KRYLOV_RTOL) / np.log(rate) > 1.5 * budget:
+                    if rate >= 1.0 or np.log(0.5 * rtol) / np.log(rate) > 1.5 * budget:
                         raise _Stalled
 
             try:
                 y, _info = spla.gmres(
                     op,
                     b,
-                    rtol=0.5 * KRYLOV_RTOL,
+                    rtol=0.5 * rtol,
                     atol=0.0,
                     restart=budget,
                     maxiter=1,
@@ -316,7 +318,7 @@ class LinearSolver:
             self.solves += count[0]
             self.krylov_iterations += count[0]
             res = np.linalg.norm(J @ x - b)
-            if not np.all(np.isfinite(x)) or res > KRYLOV_RTOL * bnorm:
+            if not np.all(np.isfinite(x)) or res > rtol * bnorm:
                 return None
             self.krylov_solves += 1
             return x

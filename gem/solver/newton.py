@@ -52,6 +52,22 @@ class NewtonResult:
     history: list = field(default_factory=list)  # residual norm per iteration
 
 
+FORCING_MAX = 1e-2  # loosest relative linear residual an iterative step may have
+
+
+def forcing(history: list, tolerance: float) -> float:
+    """Relative linear residual an iterative (Krylov) Newton step needs: Eisenstat–Walker
+    choice 2, η = 0.5 (r_k / r_{k−1})², at most FORCING_MAX, and no tighter than what still
+    takes the next residual below a tenth of the tolerance (0.1 tol / r_k). The linear
+    solver floors it at its own KRYLOV_RTOL. The equilibrium test is untouched: only how
+    accurately each step solves the linearised problem changes."""
+    r = history[-1]
+    eta = 0.5 * (r / history[-2]) ** 2 if len(history) > 1 and history[-2] > 0 else FORCING_MAX
+    if r > 0:
+        eta = max(eta, 0.1 * tolerance / r)
+    return float(min(eta, FORCING_MAX))
+
+
 def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonResult:
     z = np.array(z0, float)
     state = problem.evaluate(z)
@@ -88,7 +104,7 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
         if hasattr(linear, "solve_near"):
             # a sparse kept factor of the same pattern preconditions GMRES on J; it
             # refactorises (and records the key) only when that does not converge
-            dz = linear.solve_near(J, -state.residual, key)
+            dz = linear.solve_near(J, -state.residual, key, forcing(history, settings.tolerance))
         else:
             linear.key = key
             dz = linear.solve(J, -state.residual)
