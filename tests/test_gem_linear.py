@@ -166,4 +166,4 @@ def test_forcing_term():
     assert forcing([1.0], 1e-10) == FORCING_MAX  # first step: loosest
     assert forcing([1.0, 0.1], 1e-10) == pytest.approx(0.5 * 0.1**2)
     assert forcing([1.0, 1e-3], 1e-10) == pytest.approx(0.5e-6)  # fast convergence: tight
-    assert forcing([1e-8, 5e-10], 1e-10) == pytest.approx(0.1 * 1e-10 / 5e-10)  # near the end
+    assert forcing([1e-6, 1e-8], 1e-10) == pytest.approx(1e-3)  # near the end: 0.1 tol / r
