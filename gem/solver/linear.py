@@ -67,10 +67,6 @@ def choose(size: int, requested: str = "auto") -> str:
     return "pardiso" if pardiso_available() else "superlu"
 
 
-class _Stalled(Exception):
-    """GMRES will not reach the tolerance within its budget."""
-
-
 class Pardiso:
     """MKL PARDISO LU (mtype 11) with the analysis kept per sparsity pattern.
 
@@ -281,42 +277,41 @@ class LinearSolver:
             budget = KRYLOV_BUDGET * self.factor_s / per
             budget = int(np.clip(budget, KRYLOV_MIN_ITER, KRYLOV_MAX_ITER))
             factor, n = self._factor, J.shape[0]
-            count = [0]
-
-            def precond(v):
-                count[0] += 1
-                return self._back(factor, v)
-
-            op = spla.LinearOperator((n, n), matvec=lambda v: J @ precond(v), dtype=float)
-            seen = [0]
-
-            def give_up_early(rel):
-                # geometric rate so far: would the tolerance be reached within the budget?
-                seen[0] += 1
-                k = seen[0]
-                if k >= 4 and rel > 0.0:
-                    rate = rel ** (1.0 / k)
+            # flexible GMRES (right-preconditioned, no restart): V the Arnoldi basis of
+            # J M⁻¹, Z = M⁻¹ V; its least-squares residual is the true one (exact arithmetic)
+            V = np.empty((budget + 1, n))
+            Z = np.empty((budget, n))
+            H = np.zeros((budget + 1, budget))
+            V[0] = b / bnorm
+            y, k, stalled = None, 0, False
+            for j in range(budget):
+                Z[j] = self._back(factor, V[j])
+                w = J @ Z[j]
+                h = V[: j + 1] @ w  # classical Gram–Schmidt, twice
+                w -= V[: j + 1].T @ h
+                h2 = V[: j + 1] @ w
+                w -= V[: j + 1].T @ h2
+                H[: j + 1, j] = h + h2
+                H[j + 1, j] = np.linalg.norm(w)
+                e1 = np.zeros(j + 2)
+                e1[0] = bnorm
+                y, *_ = np.linalg.lstsq(H[: j + 2, : j + 1], e1, rcond=None)
+                rel = np.linalg.norm(e1 - H[: j + 2, : j + 1] @ y) / bnorm
+                k = j + 1
+                if rel <= 0.5 * rtol or H[j + 1, j] <= 1e-14 * bnorm:
+                    break
+                if k >= 4:
+                    # geometric rate so far: would the tolerance be reached within budget?
+                    rate = rel ** (1.0 / k) if rel > 0.0 else 0.0
                     if rate >= 1.0 or np.log(0.5 * rtol) / np.log(rate) > 1.5 * budget:
-                        raise _Stalled
-
-            try:
-                y, _info = spla.gmres(
-                    op,
-                    b,
-                    rtol=0.5 * rtol,
-                    atol=0.0,
-                    restart=budget,
-                    maxiter=1,
-                    callback=give_up_early,
-                    callback_type="pr_norm",
-                )
-            except _Stalled:
-                self.solves += count[0]
-                self.krylov_iterations += count[0]
+                        stalled = True
+                        break
+                V[j + 1] = w / H[j + 1, j]
+            self.solves += k
+            self.krylov_iterations += k
+            if stalled or y is None:
                 return None
-            x = precond(y)
-            self.solves += count[0]
-            self.krylov_iterations += count[0]
+            x = Z[:k].T @ y
             res = np.linalg.norm(J @ x - b)
             if not np.all(np.isfinite(x)) or res > rtol * bnorm:
                 return None
