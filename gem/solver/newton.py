@@ -14,7 +14,10 @@ Modified Newton (``reuse_factor``): while the key stays the one of the factorisa
 kept by the linear solver — across iterations *and* calls — a step is one
 back-substitution with that factor; it is kept when the residual falls by
 ``contraction`` at least, otherwise the Jacobian is assembled and factorised afresh.
-So a stage whose contact statuses do not change costs a few back-substitutions.
+So a stage whose contact statuses do not change costs a few back-substitutions. When
+the key differs, the Jacobian is assembled and handed to ``linear.solve_near`` if the
+solver has it (gem.solver.linear: GMRES preconditioned with the kept sparse factor, a
+refactorisation only when that stalls), else factorised.
 
 The solver returns the last state, so the caller never recomputes it.
 """
@@ -55,6 +58,22 @@ class NewtonResult:
     history: list = field(default_factory=list)  # residual norm per iteration
 
 
+FORCING_MAX = 1e-2  # loosest relative linear residual an iterative step may have
+
+
+def forcing(history: list, tolerance: float) -> float:
+    """Relative linear residual an iterative (Krylov) Newton step needs: Eisenstat–Walker
+    choice 2, η = 0.5 (r_k / r_{k−1})², at most FORCING_MAX, and no tighter than what still
+    takes the next residual below a tenth of the tolerance (0.1 tol / r_k). The linear
+    solver floors it at its own KRYLOV_RTOL. The equilibrium test is untouched: only how
+    accurately each step solves the linearised problem changes."""
+    r = history[-1]
+    eta = 0.5 * (r / history[-2]) ** 2 if len(history) > 1 and history[-2] > 0 else FORCING_MAX
+    if r > 0:
+        eta = max(eta, 0.1 * tolerance / r)
+    return float(min(eta, FORCING_MAX))
+
+
 def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonResult:
     z = np.array(z0, float)
     state = problem.evaluate(z)
@@ -87,8 +106,14 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
                     z, state = z + dz, trial
                     it += 1
                     continue
-        linear.key = key
-        dz = linear.solve(problem.jacobian(z, state), -state.residual)
+        J = problem.jacobian(z, state)
+        if hasattr(linear, "solve_near"):
+            # a sparse kept factor of the same pattern preconditions GMRES on J; it
+            # refactorises (and records the key) only when that does not converge
+            dz = linear.solve_near(J, -state.residual, key, forcing(history, settings.tolerance))
+        else:
+            linear.key = key
+            dz = linear.solve(J, -state.residual)
         if dz is None or not np.all(np.isfinite(dz)):
             return NewtonResult(False, z, state, it, r, "singular stiffness", first, history)
         dz = problem.limit_step(z, dz)
