@@ -15,7 +15,7 @@ contact closes outside it, and the snap-through test.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -233,6 +233,7 @@ class StageProblem:
         if beta is None:
             beta = 0.0 if ws.linear.dense else SLIDING_STIFFNESS
         self.sliding_stiffness, self._beta, self._last_status = float(beta), 0.0, None
+        self._beta0 = float(beta)
 
     def initial_guess(self) -> np.ndarray:
         z = np.zeros(self.dofs.size)
@@ -416,6 +417,19 @@ def solve_stage(
         res = newton.solve(prob, prob.initial_guess(), opts, ws.linear)
         iterations += res.iterations
         ws.timing.iterations += res.iterations
+        if not res.converged and res.reason.startswith("no convergence") and not prob._beta0:
+            # Newton stalled, typically cycling between stick and slide at contacts sitting
+            # at the Coulomb limit: once more with sliding contacts keeping some tangential
+            # stiffness in Newton's tangent while statuses change (newton_contacts)
+            sticky = replace(settings, sliding_stiffness=SLIDING_STIFFNESS)
+            retry = StageProblem(
+                model, sticky, ws, eq, pairs, target, strain_control, target_strain
+            )
+            again = newton.solve(retry, retry.initial_guess(), opts, ws.linear)
+            iterations += again.iterations
+            ws.timing.iterations += again.iterations
+            if again.converged:
+                prob, res = retry, again
         if not res.converged:
             return StageResult(
                 False,
