@@ -146,6 +146,9 @@ def test_strains_converge_under_increment_refinement(fcc14_scene):
                 f"loading.increment={inc}",
                 "loading.mu_sigma=0",
                 f"loading.max_stages={int(round(3.96 / inc))}",
+                # whole stages: the increment sets the error (with the default path
+                # tolerance the tolerance does, test_path_tolerance.py)
+                "gem.path_tolerance=0",
             ),
             progress=False,
         )

@@ -7,9 +7,9 @@ slip direction turns; the Coulomb corrector (one backward-Euler update per step)
 O(turn) there, and ``gem.path_tolerance`` splits a step until no sliding force turns by more.
 So the paths at the shipped increment Δσz = 0.06 and at ×4 must agree at their common stages
 (every 4th) to within the tolerance, and the difference must fall with it.
-Measured (γoct, max over common stages / max γoct): whole stages 1.2e-3, 1e-2 → 5.4e-5,
-1e-3 → 1.1e-5 (1e-4 → 8e-7, too slow for a test). Asserted: below the tolerance itself,
-falling ≥ 10× from whole stages to 1e-2 and ≥ 2.5× (half the measured 5×) from 1e-2 to 1e-3.
+Measured (γoct, max over common stages / max γoct): whole stages 1.2e-3, 1e-2 → 1.5e-4,
+1e-3 → 1.1e-6. Asserted: below the tolerance itself, falling ≥ 4× (half the measured 8.5×)
+from whole stages to 1e-2 and ≥ 10× (measured 130×) from 1e-2 to 1e-3.
 """
 
 from __future__ import annotations
@@ -47,5 +47,5 @@ def test_difference_between_increments_falls_with_the_path_tolerance(fcc14_scene
     whole, coarse, fine = (_gamma_at_common_stages(fcc14_scene, t) for t in (0.0, 1e-2, 1e-3))
     assert np.isfinite([whole, coarse, fine]).all()
     assert coarse < 1e-2 and fine < 1e-3
-    assert coarse < whole / 10
-    assert fine < coarse / 2.5
+    assert coarse < whole / 4
+    assert fine < coarse / 10

@@ -117,6 +117,7 @@ def advance(
     start: StageTarget,
     target: StageTarget,
     halvings_left: int,
+    halve_failures: bool = True,
 ) -> tuple[StageResult, int]:
     """Reach ``target`` from ``eq`` (at ``start``) in sub-steps: halved when a step finds no
     equilibrium, and split into ⌈turn / path_tolerance⌉ equal pieces when a sliding
@@ -124,14 +125,22 @@ def advance(
     Coulomb corrector integrates a step in one backward-Euler update, exact for a fixed slip
     direction and off by O(turn) otherwise, so the tolerance sets the path error
     (docs/model.md, "The stage solve"). No piece is finer than 2^-max_halvings of the
-    stage. Returns the result and the number of sub-steps solved."""
+    stage. Pieces of a converged step are not halved when they fail (``halve_failures``):
+    the step is kept whole at once, instead of being searched below for an accuracy the
+    contact statuses do not allow (random1k: 65 sub-steps per stage, 64 of them discarded).
+    Returns the result and the number of sub-steps solved."""
     res = solve_detaching(model, settings, ws, eq, target)
     frozen = ws.frozen.copy()
     tol = settings.path_tolerance
     turn = slip_turn(model, eq, res.equilibrium, settings.small) if res.converged else 0.0
     if tol <= 0 or turn <= tol:
         turn = 0.0
-    if (res.converged and not turn) or halvings_left == 0 or res.reason == "wall-clock limit":
+    if (
+        (res.converged and not turn)
+        or halvings_left == 0
+        or res.reason == "wall-clock limit"
+        or (not res.converged and not halve_failures)
+    ):
         res.coarse += int(bool(turn))
         return res, 1
     k = 2 if not res.converged else min(math.ceil(turn / tol), 2**halvings_left)
@@ -149,7 +158,9 @@ def advance(
                 target.strain_control, eq.strain + f * (target.strain - eq.strain), target.strain
             ),
         )
-        piece, more = advance(model, settings, ws, here, at, step, halvings_left - levels)
+        piece, more = advance(
+            model, settings, ws, here, at, step, halvings_left - levels, not res.converged
+        )
         spent, pieces = spent + piece.iterations, pieces + more
         if not piece.converged:
             break
@@ -229,7 +240,11 @@ def solve_detaching(
 
 def slip_turn(model: Model, before: Equilibrium, after: Equilibrium, small: bool) -> float:
     """Largest angle (radians) between a contact's tangential force at ``before`` (carried
-    to its frame at ``after``) and at ``after``, over the contacts sliding at ``after``."""
+    to its frame at ``after``) and at ``after``, over the contacts sliding at ``after``,
+    each weighted by its |ft| relative to the mean contact force (capped at 1): the force
+    error of the corrector is |ft|·angle, and a nearly unloaded contact, whose direction
+    may swing by any angle in any step, would otherwise ask for sub-steps without end
+    (random1k: every stage split to the 2^-6 cap, 65 sub-steps, at unchanged accuracy)."""
     cs = after.contacts
     sliding = cs.sliding
     if not sliding.any():
@@ -243,7 +258,10 @@ def slip_turn(model: Model, before: Equilibrium, after: Equilibrium, small: bool
     if not ok.any():
         return 0.0
     cos = np.einsum("ij,ij->i", a[ok], b[ok]) / (na[ok] * nb[ok])
-    return float(np.max(np.arccos(np.clip(cos, -1.0, 1.0))))
+    loaded = cs.fn > 0
+    mean_force = np.mean(np.linalg.norm(cs.force[loaded], axis=1))
+    weight = np.minimum(1.0, nb[ok] / mean_force)
+    return float(np.max(weight * np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 def run_path(model: Model, settings: Settings, targets, frozen: np.ndarray, ws=None):
