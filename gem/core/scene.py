@@ -202,15 +202,16 @@ SCHEMA: dict[str, Any] = {
             "internal spheres that cannot be held are taken out of the solve",
         ),
         "timeout_s": Key(1800.0, float, positive, "wall-clock limit of a run"),
-        # 0.002: fcc14 mu_sigma = -1 / +1 within 8.4e-5 / 5.9e-5 (gamma_oct, relative max)
+        # 0.002: fcc14 mu_sigma = -1 / +1 within 1.0e-4 / 1.3e-4 (gamma_oct, relative max)
         # of the x1/16 run at 0.0005; whole stages (0) are off by 4.4e-4 / 1.6e-3. The error
-        # falls about linearly with the tolerance (docs/model.md, "The stage solve")
+        # falls with the tolerance (docs/model.md, "The stage solve")
         "path_tolerance": Key(
             0.002,
             float,
             nonnegative,
-            "largest turn (radians) of a sliding contact's force per sub-step: a stage is "
-            "split into ceil(turn / path_tolerance) pieces, down to 2^-max_halvings of it; "
+            "largest turn (radians, weighted by the contact's |ft| over the mean contact "
+            "force, capped at 1) of a sliding contact's force per sub-step: a stage is split "
+            "into ceil(turn / path_tolerance) pieces, down to 2^-max_halvings of it; "
             "0: whole stages",
         ),
     },
