@@ -179,6 +179,10 @@ def scene_for(case: Case, engine: str, workdir: Path):
     timeout = max(case.limit_s * 2, 60.0)  # the bench's own limit acts first
     if engine == "gem":
         raw.setdefault("gem", {})["timeout_s"] = timeout
+        # whole stages: the bench measures the stage solve itself; gem.path_tolerance
+        # re-solves a stage in pieces for accuracy, which the trade-off measures (at the
+        # default 0.002 random10k did not finish within the 240 s limit)
+        raw["gem"]["path_tolerance"] = 0.0
     else:
         raw.setdefault(engine, {})["timeout_s"] = timeout
     path = workdir / f"{case.label}.{engine}.toml"
