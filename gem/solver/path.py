@@ -204,19 +204,19 @@ def solve_detaching(
             target_strain=target.strain,
         )
 
+    def lost_in(st):  # moving internal spheres without a touching contact in state st
+        return ~model.boundary & ~ws.frozen & (touching_contacts(model, st.pairs, st.contacts) == 0)
+
     first = res = solve()
     before = ws.frozen.copy()
-    internal = ~model.boundary
     for _round in range(MAX_DETACH_ROUNDS):
         if res.converged or res.last_state is None or res.reason == "wall-clock limit":
             break
-        st = res.last_state
-        lost = internal & ~ws.frozen & (touching_contacts(model, st.pairs, st.contacts) == 0)
+        lost = lost_in(res.last_state)
         if not lost.any() and _round == 0:
             # Newton may fail near the loss of contact without its last trial showing it
             # (short line-search steps): ask the tangent step from the start instead
-            st = next_statuses(model, settings, ws, eq, target)
-            lost = internal & ~ws.frozen & (touching_contacts(model, st.pairs, st.contacts) == 0)
+            lost = lost_in(next_statuses(model, settings, ws, eq, target))
         if not lost.any():
             break
         ws.set_frozen(ws.frozen | lost)
@@ -273,8 +273,8 @@ def run_path(model: Model, settings: Settings, targets, frozen: np.ndarray, ws=N
 
 
 def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
-    """Stage after stage, with detachment and re-contact (docs/model.md, "Event-resolved
-    stages and detachment"): a sphere left without a load-carrying contact leaves the
+    """Stage after stage, with detachment and re-contact (docs/model.md, "The stage solve:
+    detachment, end of path, sub-steps"): a sphere left without a load-carrying contact leaves the
     unknowns and stays where it is, as it floats at rest in damped DEM; its candidate pairs
     are still evaluated (they act on its neighbours once they close); when one of its
     contacts carries load again it rejoins the unknowns, if the stage then still has an

@@ -233,7 +233,6 @@ class StageProblem:
         if beta is None:
             beta = 0.0 if ws.linear.dense else SLIDING_STIFFNESS
         self.sliding_stiffness, self._beta, self._last_status = float(beta), 0.0, None
-        self._beta0 = float(beta)
 
     def initial_guess(self) -> np.ndarray:
         z = np.zeros(self.dofs.size)
@@ -417,7 +416,8 @@ def solve_stage(
         res = newton.solve(prob, prob.initial_guess(), opts, ws.linear)
         iterations += res.iterations
         ws.timing.iterations += res.iterations
-        if not res.converged and res.reason.startswith("no convergence") and not prob._beta0:
+        stalled = not res.converged and res.reason.startswith("no convergence")
+        if stalled and not prob.sliding_stiffness:
             # Newton stalled, typically cycling between stick and slide at contacts sitting
             # at the Coulomb limit: once more with sliding contacts keeping some tangential
             # stiffness in Newton's tangent while statuses change (newton_contacts)
