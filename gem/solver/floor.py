@@ -25,7 +25,7 @@ def measure_floor_arrays(model: Model, settings: Settings, frozen, target) -> di
     ws = make_workspace(model, settings, frozen)
     eq = initial_equilibrium(model, settings)
     prob = StageProblem(model, settings, ws, eq, eq.pairs, np.asarray(target, float))
-    state = prob.evaluate(prob.initial_guess())
+    state = prob.evaluate(prob.start())
     t = time.perf_counter()
     J = prob.jacobian(None, state)
     assemble_s = time.perf_counter() - t

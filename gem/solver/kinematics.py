@@ -293,3 +293,68 @@ def _dot(a, b):
     (make verify: slip groups and strains of fcc14 beyond the round-off tolerances).
     Norms stay left to right, as np.linalg.norm sums them."""
     return (a[0] * b[0] + a[2] * b[2]) + a[1] * b[1]
+
+
+@njit(cache=True)
+def pairwise_sum(a):
+    """np.sum of a contiguous float64 array, summed in numpy's pairwise order (blocks of
+    128, eight accumulators), so that a mean rounds as np.mean does."""
+    n = a.shape[0]
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i]
+        return res
+    if n <= 128:
+        r = a[:8].copy()
+        i = 8
+        while i < n - (n % 8):
+            for j in range(8):
+                r[j] += a[i + j]
+            i += 8
+        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+        while i < n:
+            res += a[i]
+            i += 1
+        return res
+    n2 = n // 2
+    n2 -= n2 % 8
+    return pairwise_sum(a[:n2]) + pairwise_sum(a[n2:])
+
+
+@njit(cache=True)
+def slip_turn(ft_before, n_before, normal, ft, fn, sliding, small):
+    """Largest angle between a sliding contact's tangential force before (carried to its
+    current frame) and now, weighted by min(1, |ft| / mean force of the loaded contacts)
+    (gem.solver.path.slip_turn says why). Arrays over the current candidate list."""
+    m = fn.shape[0]
+    loaded = np.empty(m)
+    count = 0
+    for c in range(m):
+        if fn[c] > 0:
+            f0 = fn[c] * normal[c, 0] + ft[c, 0]
+            f1 = fn[c] * normal[c, 1] + ft[c, 1]
+            f2 = fn[c] * normal[c, 2] + ft[c, 2]
+            loaded[count] = np.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+            count += 1
+    if count == 0:
+        return 0.0
+    mean_force = pairwise_sum(loaded[:count]) / count
+    worst = 0.0
+    v = np.empty(3)
+    for c in range(m):
+        if not sliding[c]:
+            continue
+        for i in range(3):
+            v[i] = ft_before[c, i]
+        if not small:
+            _rotate_to(v, n_before[c], normal[c])
+        b = ft[c]
+        na = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        nb = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+        if na > 0 and nb > 0:
+            cos = min(1.0, max(-1.0, _dot(v, b) / (na * nb)))
+            angle = min(1.0, nb / mean_force) * np.arccos(cos)
+            if angle > worst:
+                worst = angle
+    return worst

@@ -26,10 +26,9 @@ is judged on the unshifted residual.
 from __future__ import annotations
 
 import time
-import warnings
 
 import numpy as np
-import scipy.linalg as sla
+from scipy.linalg import lapack
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -192,12 +191,12 @@ class LinearSolver:
 
     def _factorise(self, J):
         if self.kind == "lapack-lu":
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", sla.LinAlgWarning)
-                lu = sla.lu_factor(J, check_finite=False)
-            if not np.all(np.isfinite(lu[0])) or np.any(np.diag(lu[0]) == 0.0):
+            # LAPACK directly: scipy.linalg.lu_factor / lu_solve add 60 µs of argument
+            # checks per call, twice a back-substitution of random141's 201 unknowns
+            lu, piv, info = lapack.dgetrf(J)
+            if info < 0 or not np.all(np.isfinite(lu)) or np.any(np.diag(lu) == 0.0):
                 return None
-            return lu
+            return lu, piv
         if self.kind == "pardiso":
             if self._pardiso is None:
                 self._pardiso = Pardiso()
@@ -210,7 +209,8 @@ class LinearSolver:
 
     def _back(self, factor, rhs):
         if self.kind == "lapack-lu":
-            return sla.lu_solve(factor, rhs, check_finite=False)
+            x, info = lapack.dgetrs(factor[0], factor[1], rhs)
+            return x if info == 0 else None
         if self.kind == "pardiso":
             return factor.solve(rhs)
         return factor.solve(rhs)

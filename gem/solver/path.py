@@ -14,8 +14,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from gem.solver import assembly
-from gem.solver.kinematics import rotate_to
+from gem.solver import assembly, kinematics
 from gem.solver.linear import LinearSolver, choose, single_blas_thread
 from gem.solver.settings import Settings
 from gem.solver.stage import (
@@ -246,22 +245,12 @@ def slip_turn(model: Model, before: Equilibrium, after: Equilibrium, small: bool
     may swing by any angle in any step, would otherwise ask for sub-steps without end
     (random1k: every stage split to the 2^-6 cap, 65 sub-steps, at unchanged accuracy)."""
     cs = after.contacts
-    sliding = cs.sliding
-    if not sliding.any():
+    if not cs.sliding.any():
         return 0.0
     ft0, n0 = carry_history(before, after.pairs, model.n)
-    if not small:
-        ft0 = rotate_to(ft0, n0, cs.normal)
-    a, b = ft0[sliding], cs.ft[sliding]
-    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
-    ok = (na > 0) & (nb > 0)
-    if not ok.any():
-        return 0.0
-    cos = np.einsum("ij,ij->i", a[ok], b[ok]) / (na[ok] * nb[ok])
-    loaded = cs.fn > 0
-    mean_force = np.mean(np.linalg.norm(cs.force[loaded], axis=1))
-    weight = np.minimum(1.0, nb[ok] / mean_force)
-    return float(np.max(weight * np.arccos(np.clip(cos, -1.0, 1.0))))
+    return float(
+        kinematics.slip_turn(ft0, n0, cs.normal, cs.ft, cs.fn, cs.sliding, bool(small))
+    )
 
 
 def run_path(model: Model, settings: Settings, targets, frozen: np.ndarray, ws=None):
@@ -357,7 +346,7 @@ def next_statuses(model: Model, settings: Settings, ws: Workspace, eq, target: S
     prob = StageProblem(
         model, settings, ws, eq, eq.pairs, target.stress, target.strain_control, target.strain
     )
-    z0 = prob.initial_guess()
+    z0 = prob.start()
     state = prob.evaluate(z0)
     ws.linear.key = None
     dz = ws.linear.solve(prob.jacobian(z0, state), -state.residual)
@@ -381,7 +370,7 @@ def classify_failure(
     opening with the step), the detached spheres and the residual history."""
     if eq.contacts is None:  # failed at the first stage: the state of the packing as given
         prob = StageProblem(model, settings, ws, eq, eq.pairs, np.zeros(3))
-        eq.contacts = prob.evaluate(prob.initial_guess()).contacts
+        eq.contacts = prob.evaluate(prob.start()).contacts
     tangent, elastic, internal = stress_strain_tangent(model, settings, ws, eq)
     beyond = next_statuses(model, settings, ws, eq, target)
     cs_next = beyond.contacts

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gem.solver import assembly, kinematics, newton
+from gem.solver import assembly, kinematics, newton, residual
 from gem.solver.linear import LinearSolver
 from gem.solver.settings import Settings
 
@@ -55,6 +55,11 @@ class Equilibrium:
     work: float = 0.0  # cumulative work done on the boundary
     Q: np.ndarray = field(default_factory=lambda: np.zeros(3))  # boundary virial at this state
     contacts: kinematics.ContactState | None = None
+    # how this state was reached, for the next stage's predictor (StageProblem.initial_guess):
+    target: np.ndarray | None = None  # the stress target it is in equilibrium with
+    step: np.ndarray | None = None  # z − z0 of the stage that reached it
+    step_load: np.ndarray | None = None  # that stage's change of target
+    step_dofs: object = None  # the DofMap of ``step``
 
 
 @dataclass
@@ -150,9 +155,17 @@ def pair_keys(pairs: np.ndarray, n: int) -> np.ndarray:
     return pairs[:, 0].astype(np.int64) * n + pairs[:, 1]
 
 
-def carry_history(old: Equilibrium, pairs: np.ndarray, n: int):
-    """Tangential force and normal of the new candidate list, from the old one by pair key."""
+def carry_history(old: Equilibrium, pairs: np.ndarray, n: int, sliding: bool = False):
+    """Tangential force and normal of the new candidate list, from the old one by pair key
+    (and, with ``sliding``, whether the pair slid at ``old``)."""
     ft = np.zeros((len(pairs), 3))
+    slid = np.zeros(len(pairs), bool)
+    if len(old.pairs) == len(pairs) and np.array_equal(old.pairs, pairs):
+        # the same list (most stages): no search
+        ft[:], normal = old.ft, old.normal.copy()
+        if sliding and old.contacts is not None:
+            slid[:] = old.contacts.sliding
+        return (ft, normal, slid) if sliding else (ft, normal)
     branch = old.pos[pairs[:, 1]] - old.pos[pairs[:, 0]]
     normal = branch / np.linalg.norm(branch, axis=1)[:, None]
     if len(old.pairs) and len(pairs):
@@ -164,7 +177,9 @@ def carry_history(old: Equilibrium, pairs: np.ndarray, n: int):
         hit = old_key[order][loc] == new_key
         ft[hit] = old.ft[order][loc[hit]]
         normal[hit] = old.normal[order][loc[hit]]
-    return ft, normal
+        if sliding and old.contacts is not None:
+            slid[hit] = old.contacts.sliding[order][loc[hit]]
+    return (ft, normal, slid) if sliding else (ft, normal)
 
 
 def weights(model: Model, strain, small: bool):
@@ -215,7 +230,7 @@ class StageProblem:
     ):
         self.model, self.settings, self.dofs, self.eq = model, settings, ws.dofs, eq
         self.pairs, self.target, self.linear, self.timing = pairs, target, ws.linear, ws.timing
-        self.ft_old, self.n_old = carry_history(eq, pairs, model.n)
+        self.ft_old, self.n_old, self.slid = carry_history(eq, pairs, model.n, sliding=True)
         self.pattern = ws.pattern(pairs)
         self.bidx = np.flatnonzero(model.boundary)
         self.arm = model.ref_pos[self.bidx]  # (X_b − c), c = 0
@@ -228,84 +243,94 @@ class StageProblem:
         # out of the model until it rejoins (path.py), so the rest stays in exact balance
         frozen = ws.frozen
         self.silent = frozen[pairs].any(axis=1) if frozen is not None and frozen.any() else None
+        # the arrays of the compiled residual (gem.solver.residual), converted once
+        self._pairs = np.ascontiguousarray(pairs, np.int64)
+        self._free = np.ascontiguousarray(self.dofs.free, np.int64)
+        self._target = np.ascontiguousarray(target, np.float64)
+        self._target_strain = np.ascontiguousarray(self.target_strain, np.float64)
+        self._silent = (
+            np.zeros(len(pairs), np.bool_) if self.silent is None else self.silent.copy()
+        )
         # Newton's tangent of sliding contacts (newton_contacts)
         beta = settings.sliding_stiffness
         if beta is None:
             beta = 0.0 if ws.linear.dense else SLIDING_STIFFNESS
         self.sliding_stiffness, self._beta, self._last_status = float(beta), 0.0, None
 
-    def initial_guess(self) -> np.ndarray:
+    def start(self) -> np.ndarray:
+        """z at the last equilibrium (with a prescribed strain already at its target)."""
         z = np.zeros(self.dofs.size)
         z[self.dofs.n_free :] = np.where(self.strain_control, self.target_strain, self.eq.strain)
         return z
 
+    def initial_guess(self) -> np.ndarray:
+        """The start, moved along the last stage's step when this stage's change of target
+        is that step's, scaled (a secant predictor, second-order accurate on a smooth path:
+        random141 starts its shear stages at a residual of 1e-5 instead of 3e-3, and saves
+        an iteration in four). Not across a change of the unknowns (a detachment) or of the
+        load direction, nor under mixed control. Only Newton's path changes."""
+        z = self.start()
+        eq = self.eq
+        if (
+            eq.step is None
+            or eq.step_dofs is not self.dofs
+            or self.strain_control.any()
+            or eq.step_load is None
+        ):
+            return z
+        load, last = self.target - eq.target, eq.step_load
+        norms = np.linalg.norm(load) * np.linalg.norm(last)
+        if norms <= 0.0 or np.dot(load, last) < (1.0 - 1e-9) * norms:
+            return z
+        return z + (np.dot(load, last) / np.dot(last, last)) * eq.step
+
     def evaluate(self, z) -> StageState:
         t = time.perf_counter()
-        model, eq, n, nf = self.model, self.eq, self.model.n, self.dofs.n_free
-        q = np.zeros(6 * n)
-        q[self.dofs.free] = z[:nf]
-        q = q.reshape(n, 6)
-        strain = z[nf:]
-        disp = q[:, :3].copy()
-        theta = q[:, 3:].copy()
-        # boundary: u_b = −E (X_b − c) exactly (docs/model.md, "Boundary kinematics")
-        disp[self.bidx] = -(strain - eq.strain) * self.arm
-        u = eq.u + disp
-        u[self.bidx] = -strain * self.arm
-        pos = model.ref_pos + u
-        st = kinematics.evaluate(
-            model.law,
-            self.pairs,
-            model.radius,
+        model, law, pattern = self.model, self.model.law, self.pattern
+        nf = self.dofs.n_free
+        out = residual.trial_state(
+            np.asarray(z, np.float64),
+            nf,
+            self._free,
+            self.bidx,
+            self.arm,
+            self.eq.u,
+            self.eq.strain,
             model.ref_pos,
-            u,
-            disp,
-            theta,
+            self._pairs,
+            model.radius,
             self.ft_old,
             self.n_old,
-            small=self.settings.small,
-            rotations=self.dofs.rotations,
-        )
-        if self.silent is not None and self.silent.any():
-            m = self.silent
-            st.fn[m] = 0.0
-            st.ft[m] = 0.0
-            st.slip[m] = 0.0
-            st.D[m] = 0.0
-            st.geo[m] = 0.0
-            st.active[m] = False
-            st.sliding[m] = False
-        fc = assembly.contact_forces(st, self.dofs.rotations)
-        reduced = self.pattern.vector(fc)
-        R = reduced[:nf]
-        Q = -reduced[nf:]
-        W, _ = weights(model, strain, self.settings.small)
-        G = np.where(
+            float(law.kn),
+            float(law.kt),
+            float(law.mu),
+            float(law.touch_tol),
+            bool(self.settings.small),
+            bool(self.dofs.rotations),
+            self._silent,
+            pattern.vec_col,
+            pattern.vec_coef,
+            pattern.vec_src,
+            pattern.size,
+            self._target,
             self.strain_control,
-            (strain - self.target_strain) * model.volume0 * model.p_scale,
-            Q - self.target * W,
+            self._target_strain,
+            float(model.volume0),
+            float(model.p_scale),
+            float(self.r_min),
         )
-        loaded = st.fn > 0
-        fscale = (
-            np.mean(np.linalg.norm(st.force[loaded], axis=1))
-            if loaded.any()
-            else model.law.kn * model.radius.min() * 1e-12
-        )
-        force_res = np.max(np.abs(R)) / fscale if len(R) else 0.0
-        stressed = ~self.strain_control
-        stress_res = (
-            np.max(np.abs(Q / W - self.target)[stressed]) / model.p_scale if stressed.any() else 0.0
-        )
+        u, fc, Q, res, norm = out[0], out[13], out[14], out[15], out[16]
+        st = kinematics.ContactState(*out[1:13])
         self.timing.evaluate_s += time.perf_counter() - t
         return StageState(
-            pos,
+            model.ref_pos + u,
             u,
-            strain,
+            z[nf:],
             st,
             fc,
             Q,
-            np.concatenate([R, G]),
-            max(force_res, stress_res),
+            res,
+            norm,
             self.pairs,
         )
 
@@ -331,36 +356,75 @@ class StageProblem:
         self.timing.assemble_s += time.perf_counter() - t
         return J
 
+    def continued_sliding(self, cs: kinematics.ContactState) -> np.ndarray:
+        """Contacts that slid at the last equilibrium and sit on the Coulomb limit here
+        without exceeding it (|ft trial| ≥ (1 − AT_LIMIT) μ fn): a stage's initial point
+        puts every sliding contact exactly there, with no increment yet to exceed it, so
+        the consistent tangent would call it sticking and Newton's first step would treat
+        it as elastic. Under continued loading it slides on (random141: two factorisations
+        per stage, one for the sticking tangent at the start and one for the sliding one
+        after the first step). Newton takes the sliding tangent for these contacts (only
+        its path changes: the residual is untouched)."""
+        if not self.slid.any():
+            return np.zeros(len(cs.fn), bool)
+        candidates = self.slid & ~cs.sliding & (cs.fn > 0)
+        if not candidates.any():
+            return candidates
+        trial = np.linalg.norm(cs.ft_trial[candidates], axis=1)
+        at = candidates.copy()
+        at[candidates] = trial >= (1.0 - AT_LIMIT) * self.model.law.mu * cs.fn[candidates]
+        return at
+
     def newton_contacts(self, state: StageState) -> kinematics.ContactState:
-        """The contact tangents Newton uses: the consistent ones, except that a sliding
-        contact keeps β·kt of tangential stiffness (β = ``sliding_stiffness``) while the
-        contact statuses change; β falls tenfold at every Jacobian whose statuses equal the
-        last one's and is 0 once below 1e-6 of its start (then Newton is exact again).
-        Only Newton's path changes: the residual, so the equilibrium, is untouched. Why:
-        a sphere whose contacts slide has (nearly) no stiffness in the slip directions, and
-        its huge step, scaled down by limit_step, stalls every other sphere (random10k's
-        first consolidation stage: no convergence in 40 iterations at any of 5 sub-steps)."""
+        """The contact tangents Newton uses: the consistent ones, with two exceptions that
+        change only Newton's path (the residual, so the equilibrium, is untouched).
+
+        - Contacts continuing to slide from the last equilibrium (:meth:`continued_sliding`)
+          get the sliding tangent, with the slip direction of their trial force.
+        - A sliding contact keeps β·kt of tangential stiffness (β = ``sliding_stiffness``)
+          while the contact statuses change; β falls tenfold at every Jacobian whose
+          statuses equal the last one's and is 0 once below 1e-6 of its start (then Newton
+          is exact again). Why: a sphere whose contacts slide has (nearly) no stiffness in
+          the slip directions, and its huge step, scaled down by limit_step, stalls every
+          other sphere (random10k's first consolidation stage: no convergence in 40
+          iterations at any of 5 sub-steps)."""
         cs = state.contacts
+        at = self.continued_sliding(cs)
+        sliding = cs.sliding | at
+        D = cs.D
+        if at.any():
+            law = self.model.law
+            n = cs.normal[at]
+            t = cs.ft_trial[at] / np.linalg.norm(cs.ft_trial[at], axis=1)[:, None]
+            P = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
+            D = D.copy()
+            D[at] = (
+                law.kn * n[:, :, None] * n[:, None, :]
+                + law.mu * law.kn * t[:, :, None] * n[:, None, :]
+                + law.kt * (P - t[:, :, None] * t[:, None, :])
+            )
         beta0 = self.sliding_stiffness
-        if beta0 <= 0.0 or not cs.sliding.any():
+        if beta0 > 0.0 and sliding.any():
+            status = cs.active.astype(np.int8) + 2 * sliding.astype(np.int8)
+            same = self._last_status is not None and np.array_equal(status, self._last_status)
+            self._beta = 0.1 * self._beta if same else beta0
+            self._last_status = status
+            if self._beta >= 1e-6 * beta0:
+                n = cs.normal[sliding]
+                D = D.copy() if D is cs.D else D
+                D[sliding] += (self._beta * self.model.law.kt) * (
+                    np.eye(3)[None] - n[:, :, None] * n[:, None, :]
+                )
+        if D is cs.D:
             return cs
-        status = cs.active.astype(np.int8) + 2 * cs.sliding.astype(np.int8)
-        same = self._last_status is not None and np.array_equal(status, self._last_status)
-        self._beta = 0.1 * self._beta if same else beta0
-        self._last_status = status
-        if self._beta < 1e-6 * beta0:
-            return cs
-        n = cs.normal[cs.sliding]
-        D = cs.D.copy()
-        D[cs.sliding] += (self._beta * self.model.law.kt) * (
-            np.eye(3)[None] - n[:, :, None] * n[:, None, :]
-        )
         return kinematics.ContactState(**{**cs.__dict__, "D": D})
 
     def tangent_key(self, state: StageState) -> bytes:
-        """Same candidate list (pattern) and same stick/slip/open status of every contact."""
+        """Same candidate list (pattern) and same stick/slip/open status of every contact
+        in Newton's tangent (newton_contacts)."""
         cs = state.contacts
-        status = cs.active.astype(np.int8) + 2 * cs.sliding.astype(np.int8)
+        sliding = cs.sliding | self.continued_sliding(cs)
+        status = cs.active.astype(np.int8) + 2 * sliding.astype(np.int8)
         return b"%d:" % self.pattern.serial + status.tobytes() + self.strain_control.tobytes()
 
     def limit_step(self, z, dz):
@@ -379,6 +443,7 @@ class StageProblem:
 
 
 MAX_CANDIDATE_EXTENSIONS = 50
+AT_LIMIT = 1e-9  # relative distance to the Coulomb limit of a contact that slides on
 # β of StageProblem.newton_contacts for sparse systems: random1k's first consolidation
 # stage (0 → 1 kgf/cm²) converges in 13–18 iterations without sub-steps for β = 0.005–0.02
 # (β = 0: 242 iterations, 11 sub-steps; β = 0.002: no convergence; β = 0.5: linear, slow)
@@ -495,6 +560,10 @@ def solve_stage(
         work=work,
         Q=st.Q.copy(),
         contacts=cs,
+        target=np.array(target, float),
+        step=res.z - prob.start(),
+        step_load=None if eq.target is None else target - eq.target,
+        step_dofs=ws.dofs,
     )
     return StageResult(
         True, iterations, float(res.residual), "", new, float(jump_ratio), res.history
