@@ -248,9 +248,7 @@ def slip_turn(model: Model, before: Equilibrium, after: Equilibrium, small: bool
     if not cs.sliding.any():
         return 0.0
     ft0, n0 = carry_history(before, after.pairs, model.n)
-    return float(
-        kinematics.slip_turn(ft0, n0, cs.normal, cs.ft, cs.fn, cs.sliding, bool(small))
-    )
+    return float(kinematics.slip_turn(ft0, n0, cs.normal, cs.ft, cs.fn, cs.sliding, bool(small)))
 
 
 def run_path(model: Model, settings: Settings, targets, frozen: np.ndarray, ws=None):

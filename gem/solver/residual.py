@@ -78,11 +78,21 @@ def trial_state(
         b = bidx[j]
         for k in range(3):
             u[b, k] = -strain[k] * arm[j, k]
-    normal, branch, dist, overlap, active, fn, ft, ft_trial, sliding, slip, D, geo = (
-        _contact_law(
-            pairs, radius, ref_pos, u, disp, theta, ft_old, n_old, kn, kt, mu, touch_tol,
-            small, rotations,
-        )
+    normal, branch, dist, overlap, active, fn, ft, ft_trial, sliding, slip, D, geo = _contact_law(
+        pairs,
+        radius,
+        ref_pos,
+        u,
+        disp,
+        theta,
+        ft_old,
+        n_old,
+        kn,
+        kt,
+        mu,
+        touch_tol,
+        small,
+        rotations,
     )
     for c in range(silent.shape[0]):
         if silent[c]:

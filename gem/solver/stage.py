@@ -248,9 +248,7 @@ class StageProblem:
         self._free = np.ascontiguousarray(self.dofs.free, np.int64)
         self._target = np.ascontiguousarray(target, np.float64)
         self._target_strain = np.ascontiguousarray(self.target_strain, np.float64)
-        self._silent = (
-            np.zeros(len(pairs), np.bool_) if self.silent is None else self.silent.copy()
-        )
+        self._silent = np.zeros(len(pairs), np.bool_) if self.silent is None else self.silent.copy()
         # Newton's tangent of sliding contacts (newton_contacts)
         beta = settings.sliding_stiffness
         if beta is None:
