@@ -100,10 +100,9 @@ def test_dense_solver_never_uses_krylov():
     assert np.array_equal(x, ref.solve(B, b))
 
 
-@pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")
-def test_random141_path_same_equilibria_with_pardiso_and_krylov():
-    """PARDISO path: GMRES with the kept factor and the sliding stiffness of Newton's
-    tangent (both on by default for sparse systems) against the dense LU path."""
+def random141_short():
+    """random141 in 4 consolidation stages and 6 shear stages: scene, packing, stage
+    targets, the spheres that start detached (rattlers)."""
     scene = load_scene(
         ROOT / "reference_runs" / "scenes" / "random141.toml",
         ["loading.iso_increment=0.5", "loading.max_stages=6"],
@@ -112,6 +111,14 @@ def test_random141_path_same_equilibria_with_pardiso_and_krylov():
     targets = stage_targets(scene)
     frozen = np.zeros(pk.n, bool)
     frozen[pk.rattlers] = True
+    return scene, pk, targets, frozen
+
+
+@pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")
+def test_random141_path_same_equilibria_with_pardiso_and_krylov():
+    """PARDISO path: GMRES with the kept factor and the sliding stiffness of Newton's
+    tangent (both on by default for sparse systems) against the dense LU path."""
+    scene, pk, targets, frozen = random141_short()
 
     def run(kind, **more):
         settings = replace(solver_settings(scene), linear_solver=kind, **more)
@@ -134,14 +141,7 @@ def test_random141_path_same_equilibria_with_pardiso_and_krylov():
 def test_sliding_stiffness_changes_the_path_not_the_equilibria():
     """Newton's tangent with β·kt kept on sliding contacts (dense solver, β forced on)
     reaches the equilibria of the consistent tangent, to the Newton tolerance."""
-    scene = load_scene(
-        ROOT / "reference_runs" / "scenes" / "random141.toml",
-        ["loading.iso_increment=0.5", "loading.max_stages=6"],
-    )
-    pk = read_packing(scene.packing_path, touch_tol=scene.data["gem"]["touch_tol"])
-    targets = stage_targets(scene)
-    frozen = np.zeros(pk.n, bool)
-    frozen[pk.rattlers] = True
+    scene, pk, targets, frozen = random141_short()
 
     def run(beta):
         settings = replace(solver_settings(scene), sliding_stiffness=beta)

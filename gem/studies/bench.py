@@ -364,14 +364,26 @@ def _fmt(v, spec=".3g"):
     return format(v, spec)
 
 
+def _null_for_nan(value):
+    if isinstance(value, dict):
+        return {k: _null_for_nan(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_null_for_nan(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def write_report(results: list[Result], out: Path, meta: dict) -> None:
     import pandas as pd
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "cases").mkdir(exist_ok=True)
     for r in results:
+        # not measured (a failed or skipped case, a GEM-only column of a DEM case): null,
+        # not NaN (which is no JSON)
         (out / "cases" / f"{r.label}.{r.engine}.json").write_text(
-            json.dumps(asdict(r), indent=1, default=str) + "\n"
+            json.dumps(_null_for_nan(asdict(r)), indent=1, default=str, allow_nan=False) + "\n"
         )
     df = pd.DataFrame([{k: v for k, v in asdict(r).items() if k != "extra"} for r in results])
     df.to_csv(out / "bench.csv", index=False)
