@@ -143,3 +143,20 @@ def test_predictor_changes_where_newton_starts_not_where_it_ends(fcc14_into_slip
         np.testing.assert_allclose(ends[1][0], ends[0][0], rtol=0, atol=1e-9 * scale)
         if k == 60:  # smooth: the predictor's first residual is orders of magnitude lower
             assert ends[1][1][0] < 1e-2 * ends[0][1][0]
+
+
+def test_stiff_springs_run_the_whole_path():
+    """fcc14 μσ = 0 with kn/(p0·d) = 10⁶ (overlaps of 10⁻⁶ d) reaches its last target,
+    stage 167 at τoct/p = 0.8132, as YADE and LIGGGHTS do. With the sticking tangent at a
+    stage's start for contacts on the Coulomb limit, Newton cycled between stick and slide
+    in the sub-steps past the bifurcation at stage 150 and the path ended at 154."""
+    import gem
+
+    scene = gem.load_scene(
+        ROOT / "reference_runs" / "scenes" / "fcc14.toml",
+        ["loading.mu_sigma=0.0", "contact.kn=100000.0", "contact.kt=70000.0"],
+    )
+    run = gem.run(scene, engine="gem")
+    assert run.meta["end_reason"] == "path_complete"
+    assert run.meta["last_converged_stage"] == 167
+    assert run.stages["stress_ratio"].iloc[-1] == pytest.approx(0.8132, abs=1e-4)
