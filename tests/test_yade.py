@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import socket
 import subprocess
 import threading
 from pathlib import Path
@@ -70,6 +71,9 @@ def _octa7(tmp_path: Path, p0: float = 0.06, extra: str = "") -> Path:
         increment=0.01,
         extra=f"[yade]\n{extra}\n",
     )
+
+
+HELD_PORTS = (9000, 21000)  # where YADE starts looking for its TCP prompt and XML-RPC ports
 
 
 def _run_script(script: Path, timeout=120) -> subprocess.CompletedProcess:
@@ -231,10 +235,13 @@ def test_exported_script_text(tmp_path):
 @needs_yade
 def test_stage_budget_ends_path_and_parallel_runs_do_not_collide(tmp_path):
     """Problem: two exports run at the same time: octa7, and fcc14 with
-    max_steps_per_stage = 100 (its stage 1 needs ~250 steps). Answer: both exit 0; the
-    YADE TCP prompt and XML-RPC ports (bind-and-retry from 9000 / 21000) differ between
-    the two; the starved run ends `stage_not_reached` with its one row converged = 0 and
-    no contacts recorded, the other `path_complete`."""
+    max_steps_per_stage = 100 (its stage 1 needs ~250 steps), with YADE's first TCP
+    prompt and XML-RPC ports (9000, 21000) held by the test. Answer: both exit 0 and both
+    moved past the held ports (YADE binds and retries); the starved run ends
+    `stage_not_reached` with its one row converged = 0 and no contacts recorded, the other
+    `path_complete`. (Asserting that the two runs' ports differ was timing-dependent: on a
+    loaded machine one run could end before the other bound its port, and both then rightly
+    took the first free one.)"""
     from gem.core.scene import load_scene
 
     ok = Y.export(load_scene(_octa7(tmp_path)), tmp_path / "ok")
@@ -243,6 +250,16 @@ def test_stage_budget_ends_path_and_parallel_runs_do_not_collide(tmp_path):
         tmp_path / "starved",
     )
     results = {}
+    held = []
+    for port in HELD_PORTS:
+        sock = socket.socket()
+        try:
+            sock.bind(("", port))
+            sock.listen(1)
+        except OSError:  # in use already: just as good
+            sock.close()
+            continue
+        held.append(sock)
 
     def go(name, script):
         results[name] = _run_script(script)
@@ -252,6 +269,8 @@ def test_stage_budget_ends_path_and_parallel_runs_do_not_collide(tmp_path):
         t.start()
     for t in threads:
         t.join()
+    for sock in held:
+        sock.close()
     ports = {}
     for name, res in results.items():
         assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
@@ -260,7 +279,8 @@ def test_stage_budget_ends_path_and_parallel_runs_do_not_collide(tmp_path):
             re.search(r"TCP python prompt on \S+:(\d+)", log).group(1),
             re.search(r"XMLRPC info provider on http://\S+:(\d+)", log).group(1),
         )
-    assert ports["ok"][0] != ports["starved"][0] and ports["ok"][1] != ports["starved"][1]
+    for prompt, xmlrpc in ports.values():
+        assert int(prompt) != HELD_PORTS[0] and int(xmlrpc) != HELD_PORTS[1], ports
     a, b = Y.parse(ok.parent), Y.parse(starved.parent)
     assert a.end_reason == "path_complete" and list(a.stages["converged"]) == [1]
     assert b.end_reason == "stage_not_reached" and list(b.stages["converged"]) == [0]
