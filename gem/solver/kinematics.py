@@ -24,37 +24,6 @@ import numpy as np
 from numba import njit
 
 
-def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise a × b of (m,3) arrays (np.cross costs ~10x more per call at small m)."""
-    out = np.empty((len(a), 3))
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
-def rotate_to(v: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Rotate vectors v by the smallest rotation taking unit a onto unit b (row-wise).
-
-    This is how a DEM code carries the tangential force with a rotating contact frame;
-    for a ⟂ v it keeps |v| and makes v ⟂ b.
-    """
-    axis = cross(a, b)
-    s = np.linalg.norm(axis, axis=1)
-    c = np.einsum("ij,ij->i", a, b)
-    out = v.copy()
-    k = s > 1e-300
-    if k.any():
-        u = axis[k] / s[k, None]
-        vk = v[k]
-        out[k] = (
-            vk * c[k, None]
-            + cross(u, vk) * s[k, None]
-            + u * np.einsum("ij,ij->i", u, vk)[:, None] * (1.0 - c[k, None])
-        )
-    return out
-
-
 @dataclass
 class ContactLaw:
     kn: float
@@ -260,7 +229,9 @@ def _contact_law(
 
 @njit(cache=True, inline="always")
 def _rotate_to(v, a, b):
-    """In place: rotate_to for one vector (the smallest rotation taking unit a onto b)."""
+    """In place: rotate v by the smallest rotation taking unit a onto unit b — how a DEM
+    code carries the tangential force with a rotating contact frame (for a ⟂ v it keeps
+    |v| and makes v ⟂ b)."""
     x0, x1, x2 = a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
     s = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
     if s > 1e-300:
@@ -323,10 +294,9 @@ def pairwise_sum(a):
 
 
 @njit(cache=True)
-def slip_turn(ft_before, n_before, normal, ft, fn, sliding, small):
-    """Largest angle between a sliding contact's tangential force before (carried to its
-    current frame) and now, weighted by min(1, |ft| / mean force of the loaded contacts)
-    (gem.solver.path.slip_turn says why). Arrays over the current candidate list."""
+def mean_loaded_force(fn, normal, ft):
+    """(mean |fn n + ft| over the contacts with fn > 0, their number); the mean rounds as
+    np.mean(np.linalg.norm(force[loaded], axis=1)) does, and is 0 without a loaded one."""
     m = fn.shape[0]
     loaded = np.empty(m)
     count = 0
@@ -338,11 +308,21 @@ def slip_turn(ft_before, n_before, normal, ft, fn, sliding, small):
             loaded[count] = np.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
             count += 1
     if count == 0:
+        return 0.0, 0
+    return pairwise_sum(loaded[:count]) / count, count
+
+
+@njit(cache=True)
+def slip_turn(ft_before, n_before, normal, ft, fn, sliding, small):
+    """Largest angle between a sliding contact's tangential force before (carried to its
+    current frame) and now, weighted by min(1, |ft| / mean force of the loaded contacts)
+    (gem.solver.path.slip_turn says why). Arrays over the current candidate list."""
+    mean_force, count = mean_loaded_force(fn, normal, ft)
+    if count == 0:
         return 0.0
-    mean_force = pairwise_sum(loaded[:count]) / count
     worst = 0.0
     v = np.empty(3)
-    for c in range(m):
+    for c in range(fn.shape[0]):
         if not sliding[c]:
             continue
         for i in range(3):

@@ -15,7 +15,7 @@ import numpy as np
 from numba import njit
 
 from gem.solver.assembly import _contact_forces, _gather_sum
-from gem.solver.kinematics import _contact_law, pairwise_sum
+from gem.solver.kinematics import _contact_law, mean_loaded_force
 
 
 @njit(cache=True)
@@ -107,19 +107,8 @@ def trial_state(
                     D[c, i, j] = 0.0
     fc = _contact_forces(fn, normal, ft, rotations)
     reduced = _gather_sum(vec_col, vec_coef, vec_src, fc.ravel(), size)
-    m = fn.shape[0]
-    loaded = np.empty(m)
-    count = 0
-    for c in range(m):
-        if fn[c] > 0:
-            f0 = fn[c] * normal[c, 0] + ft[c, 0]
-            f1 = fn[c] * normal[c, 1] + ft[c, 1]
-            f2 = fn[c] * normal[c, 2] + ft[c, 2]
-            loaded[count] = np.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
-            count += 1
-    if count:
-        fscale = pairwise_sum(loaded[:count]) / count  # np.mean
-    else:
+    fscale, count = mean_loaded_force(fn, normal, ft)
+    if count == 0:
         fscale = kn * r_min * 1e-12
     W = np.empty(3)
     if small:

@@ -476,7 +476,8 @@ def solve_stage(
     iterations = 0
     for _extension in range(MAX_CANDIDATE_EXTENSIONS + 1):
         prob = StageProblem(model, settings, ws, eq, pairs, target, strain_control, target_strain)
-        res = newton.solve(prob, prob.initial_guess(), opts, ws.linear)
+        z0 = prob.initial_guess()  # the retry below has the same (same eq, target, unknowns)
+        res = newton.solve(prob, z0, opts, ws.linear)
         iterations += res.iterations
         ws.timing.iterations += res.iterations
         stalled = not res.converged and res.reason.startswith("no convergence")
@@ -488,7 +489,7 @@ def solve_stage(
             retry = StageProblem(
                 model, sticky, ws, eq, pairs, target, strain_control, target_strain
             )
-            again = newton.solve(retry, retry.initial_guess(), opts, ws.linear)
+            again = newton.solve(retry, z0, opts, ws.linear)
             iterations += again.iterations
             ws.timing.iterations += again.iterations
             if again.converged:
@@ -506,7 +507,7 @@ def solve_stage(
         nf = ws.dofs.n_free
         # the tangent's strain increment from eq (with a prescribed strain's jump, if any)
         step = res.first_step[nf:] if res.first_step is not None else np.zeros(3)
-        predicted = prob.initial_guess()[nf:] + step - eq.strain
+        predicted = z0[nf:] + step - eq.strain
         jump = np.max(np.abs(st.strain - eq.strain - predicted))
         # scale: the tangent's prediction, floored by the secant estimate (relative stress
         # step × current strain) so that a step the tangent predicts as ~0 is not a "snap"
