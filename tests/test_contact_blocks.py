@@ -5,7 +5,7 @@ rotating-normal stiffnesses geo. The 12×12 block Kc that assembly.py writes out
 entry must be Bᵀ D B − Bᵀ (geo P) B_t with B = [−I, N, I, N], B_t = [−I, 0, I, 0] (here as
 numpy matmuls, to round-off: the kernel's rounding is that of one BLAS, not of every
 one); the generalised forces Bᵀ f; and the fused gather of the pattern
-(``stiffness_values``) must be exactly ``values(contact_stiffness(...))``.
+(``ReducedPattern.matrix``) must be exactly the gathered ``contact_stiffness`` blocks.
 """
 
 import numpy as np
@@ -68,7 +68,11 @@ def test_block_is_its_definition(rotations):
 
 
 @pytest.mark.parametrize("rotations", [True, False])
-def test_fused_values_are_the_gathered_blocks(rotations):
+def test_fused_assembly_is_the_gathered_blocks(rotations):
+    """The compiled assembly (dense and CSC) equals the reduced blocks gathered from the
+    (m,12,12) contact stiffness in numpy, entry by entry in the same order, bit for bit:
+    J[col_i, col_j] += sign(row)·coef_i·coef_j·Kc_ij, then the strain block; rows that
+    are zeroed get no contact entries."""
     rng = np.random.default_rng(1)
     n_sph = 12
     boundary = np.zeros(n_sph, bool)
@@ -81,12 +85,35 @@ def test_fused_values_are_the_gathered_blocks(rotations):
     pattern = assembly.ReducedPattern(dofs, pairs)
     st = _state(len(pairs), seed=2)
     block = rng.standard_normal((3, 3))
-    v = pattern.stiffness_values(st, rotations, block)
-    ref_v = pattern.values(assembly.contact_stiffness(st, rotations), block)
-    assert np.array_equal(v, ref_v)
-    dense = np.bincount(pattern.dense_key, v, minlength=pattern.size**2)
-    assert np.array_equal(pattern.dense(v).ravel(), dense)
-    assert np.array_equal(pattern.sparse(v).toarray(), pattern.dense(v))
+    Kc = assembly.contact_stiffness(st, rotations)
+    idx = assembly.dof_index(pairs)
+    cols, coef = dofs.col[idx], dofs.coef[idx]
+    nf, size = dofs.n_free, dofs.size
+    for zero in (None, nf + 1):
+        expected = np.zeros((size, size))
+        for c in range(len(pairs)):
+            for i in np.flatnonzero(cols[c] >= 0):
+                for j in np.flatnonzero(cols[c] >= 0):
+                    w = (-1.0 if cols[c, i] < nf else 1.0) * coef[c, i] * coef[c, j]
+                    v = 0.0 if cols[c, i] == zero else Kc[c, i, j] * w
+                    expected[cols[c, i], cols[c, j]] += v
+        expected[nf:, nf:] += block
+        zero_rows = None
+        if zero is not None:
+            zero_rows = np.zeros(size, bool)
+            zero_rows[zero] = True
+        dense = pattern.matrix(st, rotations, block, dense=True, zero_rows=zero_rows)
+        sparse = pattern.matrix(st, rotations, block, dense=False, zero_rows=zero_rows)
+        assert np.array_equal(dense, expected)
+        assert np.array_equal(sparse.toarray(), expected)
+        assert sparse.has_sorted_indices and sparse.nnz == len(sparse.indices)
+        # every structurally possible entry is in the pattern, each once
+        structural = np.zeros((size, size), bool)
+        for c in range(len(pairs)):
+            v = cols[c][cols[c] >= 0]
+            structural[np.ix_(v, v)] = True
+        structural[nf:, nf:] = True
+        assert sparse.nnz == structural.sum()
     fc = assembly.contact_forces(st, rotations)
     expected = np.bincount(
         pattern.vec_col, pattern.vec_coef * fc.ravel()[pattern.vec_src], minlength=pattern.size

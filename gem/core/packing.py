@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError, cKDTree
+from numba import njit
+from scipy.spatial import cKDTree
 
 from gem.core.errors import BadInput
 
@@ -86,15 +87,68 @@ def cage_margin(normals) -> float:
     translation can move the sphere away from all its neighbours), <= 0 otherwise.
     Fewer than 4 normals, or coplanar ones, cannot enclose the origin: returns -inf.
     """
-    normals = np.asarray(normals, float).reshape(-1, 3)
-    if len(normals) < 4:
-        return -math.inf
-    try:
-        hull = ConvexHull(normals)
-    except QhullError:  # coplanar / degenerate: the hull has no interior
-        return -math.inf
-    # Qhull facet equations a·x + b <= 0 inside, |a| = 1, so -b is the origin's distance.
-    return float(np.min(-hull.equations[:, 3]))
+    normals = np.ascontiguousarray(np.asarray(normals, float).reshape(-1, 3))
+    return float(_hull_margin(normals))
+
+
+HULL_SIDE_TOL = 1e-12  # unit normals closer than this to a facet's plane lie on it
+
+
+@njit(cache=True)
+def _hull_margin(p):
+    """min over the convex hull's facets of the origin's distance inside it (negative:
+    outside), by enumerating the planes through three points that have every point on one
+    side (the facets; coplanar points on a facet give its plane several times). Contact
+    normals are few (≤ 14 here): C(k,3)·k operations, no Qhull call per sphere (at 10⁵
+    spheres the per-call overhead took 40 s)."""
+    k = p.shape[0]
+    if k < 4:
+        return -np.inf
+    best = np.inf
+    for i in range(k):
+        for j in range(i + 1, k):
+            for m in range(j + 1, k):
+                ax, ay, az = p[j, 0] - p[i, 0], p[j, 1] - p[i, 1], p[j, 2] - p[i, 2]
+                bx, by, bz = p[m, 0] - p[i, 0], p[m, 1] - p[i, 1], p[m, 2] - p[i, 2]
+                nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+                norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+                if norm <= 1e-12:
+                    continue  # (nearly) collinear: no plane
+                nx, ny, nz = nx / norm, ny / norm, nz / norm
+                d = nx * p[i, 0] + ny * p[i, 1] + nz * p[i, 2]
+                above = below = 0
+                for q in range(k):
+                    s = nx * p[q, 0] + ny * p[q, 1] + nz * p[q, 2] - d
+                    if s > HULL_SIDE_TOL:
+                        above += 1
+                    elif s < -HULL_SIDE_TOL:
+                        below += 1
+                if above and below:
+                    continue  # points on both sides: not a facet
+                if not above and not below:
+                    return -np.inf  # every point in one plane: no interior
+                # facet with the points on the side of −n (below) or +n (above)
+                dist = d if not above else -d
+                if dist < best:
+                    best = dist
+    return best if best < np.inf else -np.inf
+
+
+@njit(cache=True)
+def _cage_margins(pos, start, nbr, ids):
+    out = np.empty(len(ids))
+    for t in range(len(ids)):
+        i = ids[t]
+        k = start[i + 1] - start[i]
+        u = np.empty((k, 3))
+        for q in range(k):
+            for c in range(3):
+                u[q, c] = pos[nbr[start[i] + q], c] - pos[i, c]
+            norm = np.sqrt(u[q, 0] ** 2 + u[q, 1] ** 2 + u[q, 2] ** 2)
+            for c in range(3):
+                u[q, c] /= norm
+        out[t] = _hull_margin(u)
+    return out
 
 
 def find_rattlers(
@@ -140,11 +194,10 @@ def neighbour_lists(pairs, n: int):
 
 def cage_margins(pos, start, nbr, ids) -> np.ndarray:
     """:func:`cage_margin` of the unit contact normals of each sphere in ``ids``."""
-    out = np.empty(len(ids))
-    for k, i in enumerate(ids):  # one Qhull call per sphere is the irreducible part
-        u = pos[nbr[start[i] : start[i + 1]]] - pos[i]
-        out[k] = cage_margin(u / np.linalg.norm(u, axis=1)[:, None])
-    return out
+    pos = np.ascontiguousarray(pos, float)
+    return _cage_margins(
+        pos, np.asarray(start, np.int64), np.asarray(nbr, np.int64), np.asarray(ids, np.int64)
+    )
 
 
 def to_csv_text(p: Packing) -> str:

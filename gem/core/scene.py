@@ -188,6 +188,13 @@ SCHEMA: dict[str, Any] = {
             "a (sub)stage whose converged strain increment is off the tangent prediction by "
             "more than this factor is a snap-through, not a quasi-static step",
         ),
+        "linear_solver": Key(
+            "auto",
+            str,
+            one_of("auto", "lapack-lu", "pardiso", "superlu", "amg-krylov"),
+            "stage system solver; auto: dense LU up to 1500 unknowns, PARDISO below 2e5, "
+            "AMG-preconditioned Krylov above",
+        ),
         "rotations": Key(
             "auto",
             str,

@@ -56,6 +56,7 @@ def solver_settings(scene) -> Settings:
         rotations=models_rotations(scene),
         boundary_rotation_free=scene.data["boundary"]["rotation"] == "free",
         path_tolerance=g["path_tolerance"],
+        linear_solver=g["linear_solver"],
         deadline=time.monotonic() + g["timeout_s"] if g.get("timeout_s") else None,
     )
 

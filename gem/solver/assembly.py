@@ -14,7 +14,8 @@ coefficient, and the reduced contact block is ``coef_i coef_j Kc_ij`` at
 equation of the stage).
 
 The sparsity pattern depends on the candidate list only: :class:`ReducedPattern` builds it
-once per list, and every Newton iteration only sums new values into it (one bincount).
+once per list, and every Newton iteration only sums new values into it (one compiled pass
+over the contacts, :func:`_assemble`).
 """
 
 from __future__ import annotations
@@ -77,6 +78,24 @@ def make_dofmap(
         col[6 * b + k] = nf + k
         coef[6 * b + k] = -(ref_pos[b, k] - centre[k])
     return DofMap(n=n, free=free, col=col, coef=coef, rotations=rotations)
+
+
+def rigid_body_modes(dofs: DofMap, ref_pos: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """(n_free, 6) the assembly's rigid motions restricted to the free DOFs: three
+    translations, then three rotations ω = e_j (translation ω × (x − c), scaled rotation
+    r ω: with these no contact deforms). The near null space of the stiffness, for AMG."""
+    sphere, k = dofs.free // 6, dofs.free % 6
+    arm = ref_pos[sphere] - ref_pos.mean(axis=0)
+    modes = np.zeros((len(dofs.free), 6))
+    for j in range(3):
+        modes[:, j] = k == j
+        w = np.zeros(3)
+        w[j] = 1.0
+        t = np.cross(w, arm)
+        for i in range(3):
+            modes[k == i, 3 + j] = t[k == i, i]
+        modes[k == 3 + j, 3 + j] = radius[sphere[k == 3 + j]]
+    return modes
 
 
 def dof_index(pairs: np.ndarray) -> np.ndarray:
@@ -194,24 +213,43 @@ def _contact_stiffness(normal, D, geo, rotations):
 
 
 @njit(cache=True)
-def _stiffness_values(start, local, weight, normal, D, geo, rotations, strain_block):
-    """Kc.ravel()[src] * weight (then the strain block) without forming Kc: contact c's
-    entries are start[c]:start[c+1], at local = src − 144 c in its block."""
+def _assemble(out, pos, dense_size, cols, coef, nf, normal, D, geo, rotations, block, zero_row):
+    """Sum the reduced contact blocks and the strain block into ``out``: the CSC data at
+    ``pos`` (entry order as in :func:`_csc_pattern`), or, when ``dense_size`` > 0, a
+    row-major dense matrix. Entry (i, j) of contact c is sign(row)·coef_i·coef_j·Kc_ij, Kc
+    built per contact (:func:`_block`, no (m,12,12) array); rows with ``zero_row`` get 0.
+    Summed in entry order, as np.bincount would."""
     m = normal.shape[0]
-    ne = local.shape[0]
-    v = np.empty(ne + 9)
     K = np.zeros((12, 12))
     Kf = K.reshape(144)
     N, DN = np.empty((3, 3)), np.empty((3, 3))
+    e = 0
     for c in range(m):
-        if start[c] == start[c + 1]:
+        nv = 0
+        for a in range(12):
+            if cols[c, a] >= 0:
+                nv += 1
+        if nv == 0:
             continue
         _block(K, normal[c], D[c], geo[c], rotations, N, DN)
-        for e in range(start[c], start[c + 1]):
-            v[e] = Kf[local[e]] * weight[e]
-    for e in range(9):
-        v[ne + e] = strain_block[e]
-    return v
+        for a in range(12):
+            ca = cols[c, a]
+            if ca < 0:
+                continue
+            wa = (-1.0 if ca < nf else 1.0) * coef[c, a]
+            for b in range(12):
+                cb = cols[c, b]
+                if cb < 0:
+                    continue
+                v = 0.0 if zero_row[ca] else Kf[12 * a + b] * (wa * coef[c, b])
+                p = ca * dense_size + cb if dense_size > 0 else pos[e]
+                out[p] += v
+                e += 1
+    for i in range(3):
+        for j in range(3):
+            p = (nf + i) * dense_size + nf + j if dense_size > 0 else pos[e]
+            out[p] += block[3 * i + j]
+            e += 1
 
 
 @njit(cache=True)
@@ -224,12 +262,80 @@ def _gather_sum(col, coef, src, x, size):
 
 
 @njit(cache=True)
-def _scatter_sum(key, values, size):
-    """np.bincount(key, values, minlength=size), summed in the same order."""
-    out = np.zeros(size)
-    for e in range(key.shape[0]):
-        out[key[e]] += values[e]
-    return out
+def _csc_pattern(cols, nf, size):
+    """CSC pattern of the reduced matrix and, for every entry (contact by contact, row i
+    then column j of its 12×12 block, both DOFs in z; then the nine strain–strain entries,
+    row-major), its position in the CSC data, duplicates summed (rows ascending in each
+    column, as np.unique of col·size + row orders them). Entries are bucketed by column
+    and each bucket sorted: O(entries) memory in int32, no global sort."""
+    m = cols.shape[0]
+    start = np.zeros(size + 1, np.int64)
+    for c in range(m):
+        nv = 0
+        for a in range(12):
+            if cols[c, a] >= 0:
+                nv += 1
+        for b in range(12):
+            if cols[c, b] >= 0:
+                start[cols[c, b] + 1] += nv
+    for k in range(3):
+        start[nf + k + 1] += 3
+    for k in range(size):
+        start[k + 1] += start[k]
+    n_entries = start[size]
+    rows = np.empty(n_entries, np.int32)
+    fill = start[:size].copy()
+    for c in range(m):
+        for a in range(12):
+            ca = cols[c, a]
+            if ca < 0:
+                continue
+            for b in range(12):
+                cb = cols[c, b]
+                if cb >= 0:
+                    rows[fill[cb]] = ca
+                    fill[cb] += 1
+    for i in range(3):
+        for j in range(3):
+            rows[fill[nf + j]] = nf + i
+            fill[nf + j] += 1
+    # per column: sort the bucket, merge duplicates; final[slot] = position in the data
+    final = np.empty(n_entries, np.int32)
+    indices = np.empty(n_entries, np.int32)
+    indptr = np.zeros(size + 1, np.int32)
+    nnz = 0
+    for col in range(size):
+        s0, s1 = start[col], start[col + 1]
+        order = np.argsort(rows[s0:s1])
+        prev = -1
+        for t in range(s1 - s0):
+            r = rows[s0 + order[t]]
+            if r != prev:
+                indices[nnz] = r
+                nnz += 1
+                prev = r
+            final[s0 + order[t]] = nnz - 1
+        indptr[col + 1] = nnz
+    # the same traversal again: entry e's slot, hence its position
+    pos = rows  # reused: slot → position, in entry order
+    fill[:] = start[:size]
+    e = 0
+    for c in range(m):
+        for a in range(12):
+            if cols[c, a] < 0:
+                continue
+            for b in range(12):
+                cb = cols[c, b]
+                if cb >= 0:
+                    pos[e] = final[fill[cb]]
+                    fill[cb] += 1
+                    e += 1
+    for i in range(3):
+        for j in range(3):
+            pos[e] = final[fill[nf + j]]
+            fill[nf + j] += 1
+            e += 1
+    return pos, indices[:nnz].copy(), indptr
 
 
 class ReducedPattern:
@@ -237,78 +343,57 @@ class ReducedPattern:
 
     Rows of the Jacobian are signed: force balance rows are −(reduced K) (dR/dz = −TᵀKT),
     stress rows +TᵀKT, and the strain–strain block gets the −target·dW/dε of the weights;
-    those nine entries are always in the pattern.
+    those nine entries are always in the pattern. Kept per list: each contact's 12 columns
+    and coefficients, and one int32 data position per matrix entry (10⁵ spheres: 8.6·10⁷
+    entries, 0.34 GB; the index arrays of a global sort took 11 GB).
     """
 
     def __init__(self, dofs: DofMap, pairs: np.ndarray):
         self.size = dofs.size
-        nf = dofs.n_free
+        self.n_free = dofs.n_free
         idx = dof_index(pairs)  # (m,12)
-        cols = dofs.col[idx]
-        coef = dofs.coef[idx]
-        valid = cols >= 0
+        self.cols = np.ascontiguousarray(dofs.col[idx])
+        self.coef = np.ascontiguousarray(dofs.coef[idx])
+        valid = self.cols >= 0
         self.vec_src = np.flatnonzero(valid.ravel())  # into fc.ravel()
-        self.vec_col = cols.ravel()[self.vec_src]
-        self.vec_coef = coef.ravel()[self.vec_src]
-        # matrix entries (i, j) of each 12×12 block with both DOFs in z
-        both = (valid[:, :, None] & valid[:, None, :]).reshape(len(pairs), 144)
-        src = np.flatnonzero(both.ravel())  # into Kc.ravel()
-        ci = np.repeat(cols, 12, axis=1).ravel()[src]
-        cj = np.tile(cols, (1, 12)).ravel()[src]
-        wi = np.repeat(coef, 12, axis=1).ravel()[src]
-        wj = np.tile(coef, (1, 12)).ravel()[src]
-        sign = np.where(ci < nf, -1.0, 1.0)
-        self.mat_src = src
-        self.mat_weight = sign * wi * wj
-        # the same entries contact by contact: contact c's are mat_start[c]:mat_start[c+1]
-        self.mat_start = np.searchsorted(src, 144 * np.arange(len(pairs) + 1))
-        local = src - 144 * np.repeat(np.arange(len(pairs)), np.diff(self.mat_start))
-        self.mat_local = local.astype(np.int16)  # < 144
-        k3 = np.arange(nf, nf + 3)
-        strain_rows = np.repeat(k3, 3)
-        strain_cols = np.tile(k3, 3)
-        rows = np.concatenate([ci, strain_rows])
-        cols_ = np.concatenate([cj, strain_cols])
-        # CSC order (column-major) with duplicates summed: position of every entry
-        key = cols_ * self.size + rows
-        uniq, self.mat_pos = np.unique(key, return_inverse=True)
-        self.nnz = len(uniq)
-        self.indices = (uniq % self.size).astype(np.int32)
-        counts = np.bincount(uniq // self.size, minlength=self.size)
-        self.indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
-        self.rows = rows
-        self.dense_key = rows * self.size + cols_  # row-major flat index for dense systems
-        self.n_strain_entries = 9
+        self.vec_col = self.cols.ravel()[self.vec_src]
+        self.vec_coef = self.coef.ravel()[self.vec_src]
+        self._pos = None  # CSC data positions, built on the first sparse assembly
+        self.indices = self.indptr = None
+        self.nnz = 0
+
+    def _sparse_pattern(self):
+        if self._pos is None:
+            self._pos, self.indices, self.indptr = _csc_pattern(self.cols, self.n_free, self.size)
+            self.nnz = len(self.indices)
+        return self._pos
 
     def vector(self, fc: np.ndarray) -> np.ndarray:
         """Tᵀ F: reduced generalised forces (length size)."""
         return _gather_sum(self.vec_col, self.vec_coef, self.vec_src, fc.ravel(), self.size)
 
-    def values(self, Kc: np.ndarray, strain_block: np.ndarray) -> np.ndarray:
-        """Entry values in pattern order (before summing duplicates)."""
-        v = Kc.ravel()[self.mat_src] * self.mat_weight
-        return np.concatenate([v, np.asarray(strain_block, float).ravel()])
-
-    def stiffness_values(self, state, rotations: bool, strain_block) -> np.ndarray:
-        """``values(contact_stiffness(state, rotations), strain_block)`` without the
-        (m,12,12) blocks in memory (each block is built and scattered at once)."""
+    def matrix(self, state, rotations: bool, strain_block, *, dense: bool, zero_rows=None):
+        """The reduced Jacobian of the contact tangents in ``state`` (normal, D, geo) plus
+        ``strain_block`` (3×3) on the strain rows and columns: a dense array or CSC.
+        ``zero_rows``: unknowns whose rows get no contact entries (strain-controlled)."""
         block = np.ascontiguousarray(strain_block, np.float64).ravel()
-        return _stiffness_values(
-            self.mat_start,
-            self.mat_local,
-            self.mat_weight,
+        zero = np.zeros(self.size, np.bool_) if zero_rows is None else zero_rows
+        args = (
+            self.cols,
+            self.coef,
+            self.n_free,
             state.normal,
             state.D,
             state.geo,
             rotations,
             block,
+            zero,
         )
-
-    def dense(self, values: np.ndarray) -> np.ndarray:
-        return _scatter_sum(self.dense_key, values, self.size * self.size).reshape(
-            self.size, self.size
-        )
-
-    def sparse(self, values: np.ndarray) -> sp.csc_matrix:
-        data = _scatter_sum(self.mat_pos, values, self.nnz)
+        if dense:
+            out = np.zeros(self.size * self.size)
+            _assemble(out, np.zeros(0, np.int32), self.size, *args)
+            return out.reshape(self.size, self.size)
+        pos = self._sparse_pattern()
+        data = np.zeros(self.nnz)
+        _assemble(data, pos, 0, *args)
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))

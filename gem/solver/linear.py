@@ -25,6 +25,7 @@ is judged on the unshifted residual.
 
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
@@ -33,6 +34,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 DENSE_UP_TO = 1500  # unknowns
+ITERATIVE_FROM = 200_000  # unknowns (~3·10⁴ spheres): AMG-preconditioned Krylov from here
+ITERATIVE_MAX_ITER = 200  # a solve with a fresh AMG preconditioner
+ITERATIVE_RTOL_MIN = 1e-11  # the tightest relative residual asked of an AMG-Krylov solve
+ITERATIVE_ACCEPT = 1e-3  # an AMG-Krylov solve that stalls above its target: kept up to this
 KRYLOV_RTOL = 1e-8  # relative true residual |J x − b| / |b| a Krylov solve must reach
 KRYLOV_MIN_ITER, KRYLOV_MAX_ITER = 8, 60  # iteration budget bounds (see solve_near)
 KRYLOV_BUDGET = 0.75  # GMRES iterations allowed: this × (factorisation / back-substitution)
@@ -49,21 +54,101 @@ def single_blas_thread(kind: str):
     return threadpool_limits(limits=1, user_api="blas") if kind == "lapack-lu" else nullcontext()
 
 
-def pardiso_available() -> bool:
+@functools.lru_cache(maxsize=1)
+def _mkl_pardiso():
+    """MKL's ``pardiso`` entry point, or None. Looked up directly in the environment's
+    ``lib`` (where the mkl wheel pypardiso depends on puts libmkl_rt): importing pypardiso
+    globs the whole environment for it and took 2 s per run. pypardiso's own search is
+    the fallback."""
+    import ctypes
+    import glob
+    import importlib.util
+    import os
+    import sys
+
+    if importlib.util.find_spec("pypardiso") is None:
+        return None
+    given = os.environ.get("PYPARDISO_MKL_RT")
+    candidates = [given] if given else sorted(glob.glob(f"{sys.prefix}/lib/libmkl_rt.so*"))
+    for path in candidates:
+        try:
+            return ctypes.CDLL(path).pardiso
+        except OSError:
+            continue
     try:
-        import pypardiso  # noqa: F401
+        import pypardiso
     except ImportError:
-        return False
-    return True
+        return None
+    return pypardiso.PyPardisoSolver(mtype=11)._mkl_pardiso
+
+
+def pardiso_available() -> bool:
+    return _mkl_pardiso() is not None
+
+
+KINDS = ("lapack-lu", "pardiso", "superlu", "amg-krylov")
 
 
 def choose(size: int, requested: str = "auto") -> str:
-    """ "lapack-lu" | "pardiso" | "superlu" for a system of ``size`` unknowns."""
+    """One of KINDS for a system of ``size`` unknowns."""
     if requested != "auto":
         return requested
     if size <= DENSE_UP_TO:
         return "lapack-lu"
+    if size >= ITERATIVE_FROM:
+        return "amg-krylov"
     return "pardiso" if pardiso_available() else "superlu"
+
+
+class AmgPreconditioner:
+    """An approximate inverse of the stage Jacobian J = [[J_ff, J_fs], [J_sf, J_ss]] (free
+    DOFs, then the three strains) for Krylov: one smoothed-aggregation AMG V-cycle (pyamg)
+    on the symmetric part of the stiffness −J_ff, with the rigid-body modes as its near
+    null space, and the three strain unknowns through their Schur complement
+    S = J_ss − J_sf X, X ≈ J_ff⁻¹ J_fs by the same V-cycle (block LU, one V-cycle per
+    application). The strain rows couple to every boundary sphere: left inside the AMG
+    they would make three dense rows."""
+
+    def __init__(self, J, near_nullspace=None):
+        import pyamg
+
+        J = sp.csr_matrix(J)
+        n = J.shape[0]
+        nf = n - 3
+        A = -J[:nf, :nf]
+        A = (0.5 * (A + A.T)).tocsr()
+        B = None if near_nullspace is None else np.ascontiguousarray(near_nullspace, float)
+        self.ml = pyamg.smoothed_aggregation_solver(
+            A,
+            B=B,
+            symmetry="symmetric",
+            strength=("symmetric", {"theta": 0.0}),
+            smooth=("jacobi", {"omega": 4.0 / 3.0, "degree": 1}),
+            presmoother=("block_gauss_seidel", {"sweep": "symmetric"}),
+            postsmoother=("block_gauss_seidel", {"sweep": "symmetric"}),
+            max_coarse=500,
+        )
+        del A
+        self.nf = nf
+        Jfs = J[:nf, nf:].toarray()
+        self.Jsf = J[nf:, :nf]
+        self.X = np.column_stack([-self._cycle(Jfs[:, k]) for k in range(3)])
+        S = J[nf:, nf:].toarray() - self.Jsf @ self.X
+        self.S = S
+        self.levels = len(self.ml.levels)
+
+    def _cycle(self, b):
+        return self.ml.solve(b, maxiter=1, cycle="V", tol=1e-300)
+
+    def solve(self, r) -> np.ndarray:
+        r = np.asarray(r, float)
+        nf = self.nf
+        yf = -self._cycle(r[:nf])
+        try:
+            ys = np.linalg.solve(self.S, r[nf:] - self.Jsf @ yf)
+        except np.linalg.LinAlgError:
+            ys = np.zeros(3)
+        return np.concatenate([yf - self.X @ ys, ys])
 
 
 class Pardiso:
@@ -74,9 +159,7 @@ class Pardiso:
     refactorisation of new values on the same pattern is phase 22 only."""
 
     def __init__(self):
-        import pypardiso
-
-        self._lib = pypardiso.PyPardisoSolver(mtype=11)  # finds and loads mkl_rt
+        self._pardiso = _mkl_pardiso()
         self.pt = np.zeros(64, np.int64)
         self.iparm = np.zeros(64, np.int32)
         ip = self.iparm  # 0-based here; the MKL manual's iparm(k) is ip[k-1]
@@ -103,7 +186,7 @@ class Pardiso:
         err = ctypes.c_int32(0)
         i32 = ctypes.POINTER(ctypes.c_int32)
         f64 = ctypes.POINTER(ctypes.c_double)
-        self._lib._mkl_pardiso(
+        self._pardiso(
             self.pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
             ctypes.byref(ctypes.c_int32(1)),
             ctypes.byref(ctypes.c_int32(1)),
@@ -179,6 +262,10 @@ class LinearSolver:
         self._pardiso = None
         self.key = None  # what the kept factorisation was computed for (set by the caller)
         self.krylov = kind != "lapack-lu"  # solve_near may use GMRES with the kept factor
+        # amg-krylov: the "factor" is an AMG preconditioner; every solve is a Krylov solve
+        self.iterative = kind == "amg-krylov"
+        self.near_nullspace = None  # (n_free, k) or a callable giving it (rigid-body modes)
+        self._J = None  # the Jacobian of the kept preconditioner (iterative solves again)
         self.krylov_solves = 0  # solves answered by GMRES with the kept factor
         self.krylov_iterations = 0
         self.krylov_fallbacks = 0  # GMRES gave up: refactorised
@@ -202,6 +289,9 @@ class LinearSolver:
                 self._pardiso = Pardiso()
             self._pardiso.factorize(J)
             return self._pardiso
+        if self.iterative:
+            B = self.near_nullspace() if callable(self.near_nullspace) else self.near_nullspace
+            return AmgPreconditioner(J, B)
         try:
             return spla.splu(sp.csc_matrix(J))
         except RuntimeError:
@@ -215,8 +305,12 @@ class LinearSolver:
             return factor.solve(rhs)
         return factor.solve(rhs)
 
-    def solve(self, J, rhs) -> np.ndarray | None:
-        """Factor J and solve J x = rhs; None when even the shifted system is singular."""
+    def _iterative_rtol(self, rtol) -> float:
+        return KRYLOV_RTOL if rtol is None else max(rtol, ITERATIVE_RTOL_MIN)
+
+    def solve(self, J, rhs, rtol=None) -> np.ndarray | None:
+        """Factor J and solve J x = rhs; None when even the shifted system is singular.
+        ``rtol``: the relative residual an iterative solver is asked for."""
         t = time.perf_counter()
         try:
             factor = self._factorise(J)
@@ -232,13 +326,19 @@ class LinearSolver:
             self.factor_s = time.perf_counter() - t
             if factor is None:
                 return None
-            self.solves += 1
             t1 = time.perf_counter()
-            x = self._back(factor, rhs)
+            if not self.iterative:
+                self.solves += 1
+                x = self._back(factor, rhs)
+                self.back_s = time.perf_counter() - t1
+                return x
+            self._J = J
+            factor.solve(rhs)  # times one application (it sets the Krylov budgets)
             self.back_s = time.perf_counter() - t1
-            return x
         finally:
             self.solve_s += time.perf_counter() - t
+        # (_krylov adds its own time)
+        return self._krylov(J, rhs, self._iterative_rtol(rtol), ITERATIVE_MAX_ITER)
 
     def _same_pattern(self, J) -> bool:
         kept = getattr(self, "_pattern_of_factor", None)
@@ -259,23 +359,28 @@ class LinearSolver:
         sparse factor of this pattern) factor J, which then becomes the kept one, for
         ``key``."""
         if self.krylov and self._factor is not None and self._same_pattern(J):
-            x = self._krylov(J, rhs, KRYLOV_RTOL if rtol is None else max(rtol, KRYLOV_RTOL))
+            if self.iterative:
+                tol = self._iterative_rtol(rtol)
+            else:
+                tol = KRYLOV_RTOL if rtol is None else max(rtol, KRYLOV_RTOL)
+            x = self._krylov(J, rhs, tol)
             if x is not None:
                 return x
             self.krylov_fallbacks += 1
         self.key = key
-        return self.solve(J, rhs)
+        return self.solve(J, rhs, rtol)
 
-    def _krylov(self, J, rhs, rtol):
+    def _krylov(self, J, rhs, rtol, budget=None):
         t = time.perf_counter()
         try:
             b = np.asarray(rhs, float)
             bnorm = np.linalg.norm(b)
             if bnorm == 0.0:
                 return np.zeros_like(b)
-            per = max(self.back_s, 1e-6)
-            budget = KRYLOV_BUDGET * self.factor_s / per
-            budget = int(np.clip(budget, KRYLOV_MIN_ITER, KRYLOV_MAX_ITER))
+            if budget is None:
+                per = max(self.back_s, 1e-6)
+                budget = KRYLOV_BUDGET * self.factor_s / per
+                budget = int(np.clip(budget, KRYLOV_MIN_ITER, KRYLOV_MAX_ITER))
             factor, n = self._factor, J.shape[0]
             # flexible GMRES (right-preconditioned, no restart): V the Arnoldi basis of
             # J M⁻¹, Z = M⁻¹ V; its least-squares residual is the true one (exact arithmetic)
@@ -309,21 +414,28 @@ class LinearSolver:
                 V[j + 1] = w / H[j + 1, j]
             self.solves += k
             self.krylov_iterations += k
-            if stalled or y is None:
+            if y is None or (stalled and not self.iterative):
                 return None
             x = Z[:k].T @ y
             res = np.linalg.norm(J @ x - b)
-            if not np.all(np.isfinite(x)) or res > rtol * bnorm:
+            # an AMG-Krylov step short of its target is still an inexact Newton step (there
+            # is no factorisation to fall back on): kept while it reduces the linear
+            # residual by ITERATIVE_ACCEPT; Newton's own residual test decides the rest
+            loosest = ITERATIVE_ACCEPT if self.iterative else rtol
+            if not np.all(np.isfinite(x)) or res > max(rtol, loosest) * bnorm:
                 return None
             self.krylov_solves += 1
             return x
         finally:
             self.solve_s += time.perf_counter() - t
 
-    def solve_again(self, rhs) -> np.ndarray | None:
-        """Back-substitution with the last factorisation."""
+    def solve_again(self, rhs, rtol=None) -> np.ndarray | None:
+        """Back-substitution with the last factorisation (iterative: a Krylov solve of the
+        kept preconditioner's Jacobian, i.e. the same modified-Newton step)."""
         if self._factor is None:
             return None
+        if self.iterative:
+            return self._krylov(self._J, rhs, self._iterative_rtol(rtol), ITERATIVE_MAX_ITER)
         t = time.perf_counter()
         try:
             self.solves += 1

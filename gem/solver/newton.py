@@ -74,6 +74,18 @@ def forcing(history: list, tolerance: float) -> float:
     return float(min(eta, FORCING_MAX))
 
 
+def linear_rtol(history: list, tolerance: float, linear) -> float:
+    """The relative linear residual to ask of an iterative step: :func:`forcing` for GMRES
+    preconditioned with a kept factor; for a purely iterative solver (AMG-Krylov: every
+    Newton iteration is an assembly and a Krylov solve) straight to what takes the residual
+    below a tenth of the tolerance — a stage is nearly linear between status changes, and a
+    few more Krylov iterations cost less than another Newton iteration."""
+    if getattr(linear, "iterative", False):
+        r = history[-1]
+        return float(min(FORCING_MAX, 0.1 * tolerance / r)) if r > 0 else FORCING_MAX
+    return forcing(history, tolerance)
+
+
 def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonResult:
     z = np.array(z0, float)
     state = problem.evaluate(z)
@@ -96,7 +108,8 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
             return NewtonResult(False, z, state, it, r, reason, first, history)
         key = problem.tangent_key(state) if settings.reuse_factor else None
         if key is not None and getattr(linear, "key", None) == key:
-            dz = linear.solve_again(-state.residual)
+            rtol = linear_rtol(history, settings.tolerance, linear)
+            dz = linear.solve_again(-state.residual, rtol)
             if dz is not None and np.all(np.isfinite(dz)):
                 dz = problem.limit_step(z, dz)
                 trial = problem.evaluate(z + dz)
@@ -110,7 +123,8 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
         if hasattr(linear, "solve_near"):
             # a sparse kept factor of the same pattern preconditions GMRES on J; it
             # refactorises (and records the key) only when that does not converge
-            dz = linear.solve_near(J, -state.residual, key, forcing(history, settings.tolerance))
+            rtol = linear_rtol(history, settings.tolerance, linear)
+            dz = linear.solve_near(J, -state.residual, key, rtol)
         else:
             linear.key = key
             dz = linear.solve(J, -state.residual)

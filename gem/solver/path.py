@@ -55,7 +55,12 @@ def make_workspace(model: Model, settings: Settings, frozen: np.ndarray) -> Work
         )
 
     dofs = dofs_for(frozen)
-    return Workspace(dofs, LinearSolver(choose(dofs.size, settings.linear_solver)), dofs_for)
+    ws = Workspace(dofs, LinearSolver(choose(dofs.size, settings.linear_solver)), dofs_for)
+    # for an AMG preconditioner: the rigid motions of the current unknowns
+    ws.linear.near_nullspace = lambda: assembly.rigid_body_modes(
+        ws.dofs, model.ref_pos, model.radius
+    )
+    return ws
 
 
 def loaded_contacts(model: Model, pairs: np.ndarray, contacts) -> np.ndarray:

@@ -338,19 +338,25 @@ class StageProblem:
         nf = self.dofs.n_free
         _, dW = weights(self.model, state.strain, self.settings.small)
         block = -self.target[:, None] * dW
-        values = self.pattern.stiffness_values(
-            self.newton_contacts(state), self.dofs.rotations, block
-        )
+        zero_rows = None
         if self.strain_control.any():
-            # a strain-controlled row is ε_k − target (scaled): zero it, unit diagonal
-            controlled = nf + np.flatnonzero(self.strain_control)
-            values[np.isin(self.pattern.rows, controlled)] = 0.0
+            # a strain-controlled row is ε_k − target (scaled): no contact entries, unit diagonal
+            zero_rows = np.zeros(self.dofs.size, np.bool_)
+            zero_rows[nf + np.flatnonzero(self.strain_control)] = True
+            block = block.copy()
+            block[self.strain_control] = 0.0
             scaled = np.zeros((3, 3))
             scaled[self.strain_control, self.strain_control] = (
                 self.model.volume0 * self.model.p_scale
             )
-            values[-9:] += scaled.ravel()
-        J = self.pattern.dense(values) if self.linear.dense else self.pattern.sparse(values)
+            block += scaled
+        J = self.pattern.matrix(
+            self.newton_contacts(state),
+            self.dofs.rotations,
+            block,
+            dense=self.linear.dense,
+            zero_rows=zero_rows,
+        )
         self.timing.assemble_s += time.perf_counter() - t
         return J
 
@@ -595,8 +601,7 @@ def stress_strain_tangent(model: Model, settings: Settings, ws: Workspace, eq: E
             D = model.law.kn * n[:, :, None] * n[:, None, :] + model.law.kt * P
             D[~cs.active] = 0.0
             state = kinematics.ContactState(**{**cs.__dict__, "D": D})
-        Kc = assembly.contact_stiffness(state, ws.dofs.rotations)
-        J = pattern.sparse(pattern.values(Kc, -target[:, None] * dW)).tocsc()
+        J = pattern.matrix(state, ws.dofs.rotations, -target[:, None] * dW, dense=False)
         Jff, Jfs, Jsf, Jss = J[:nf, :nf], J[:nf, nf:], J[nf:, :nf], J[nf:, nf:].toarray()
         if not elastic and 0 < nf <= 3000:
             Kff = -Jff.toarray()

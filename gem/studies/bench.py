@@ -343,14 +343,16 @@ def run_case(case: Case, engine: str, limit_s: float, mem_gb: float, workdir: Pa
             case.label, case.family, engine, "time limit", f"> {limit_s:.0f} s", peak_rss_mb=rss_mb
         )
     if proc.returncode != 0 or not out.is_file():
-        tail = log.read_text(errors="replace").strip().splitlines()[-3:]
-        memory = any("MemoryError" in t or "Cannot allocate" in t for t in tail)
+        # the report gets the child's last line (its error), not a traceback
+        lines = [t for t in log.read_text(errors="replace").splitlines() if t.strip()]
+        last = lines[-1].strip() if lines else "no output"
+        memory = any(k in last for k in ("MemoryError", "Cannot allocate", "PARDISO error -2"))
         return Result(
             case.label,
             case.family,
             engine,
             "out of memory" if memory else "failed",
-            f"exit {proc.returncode}: " + " | ".join(tail)[-300:],
+            f"exit {proc.returncode}: {last[:300]}",
             peak_rss_mb=rss_mb,
         )
     d = json.loads(out.read_text())
