@@ -114,28 +114,35 @@ def random141_short():
     return scene, pk, targets, frozen
 
 
-@pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")
-def test_random141_path_same_equilibria_with_pardiso_and_krylov():
-    """PARDISO path: GMRES with the kept factor and the sliding stiffness of Newton's
-    tangent (both on by default for sparse systems) against the dense LU path."""
+def random141_path(kind: str, **more):
+    """random141_short() solved with the linear solver ``kind``: (outcomes, workspace)."""
     scene, pk, targets, frozen = random141_short()
+    settings = replace(solver_settings(scene), linear_solver=kind, **more)
+    ws = make_workspace(solver_model(scene, pk), settings, frozen)
+    outs = [out for out, _m in scene_path(scene, pk, targets, ws)]
+    assert all(o.converged for o in outs), [o.reason for o in outs]
+    return outs, ws
 
-    def run(kind, **more):
-        settings = replace(solver_settings(scene), linear_solver=kind, **more)
-        ws = make_workspace(solver_model(scene, pk), settings, frozen)
-        outs = [out for out, _m in scene_path(scene, pk, targets, ws)]
-        assert all(o.converged for o in outs), [o.reason for o in outs]
-        return outs, ws
 
-    dense, _ = run("lapack-lu")
-    sparse, ws = run("pardiso")
-    assert ws.linear.kind == "pardiso" and ws.linear.krylov_solves > 0
-    assert len(dense) == len(sparse)
-    for a, b in zip(dense, sparse):
+def assert_same_equilibria(reference, other):
+    """Stage by stage, strains to 1e-6 of their size and the boundary virial to 1e-8: the
+    Newton tolerance, not round-off (the solvers take different Newton paths)."""
+    assert len(reference) == len(other)
+    for a, b in zip(reference, other):
         ea, eb = a.equilibrium, b.equilibrium
         scale = np.abs(ea.strain).max()
         np.testing.assert_allclose(eb.strain, ea.strain, rtol=0, atol=1e-6 * scale)
         np.testing.assert_allclose(eb.Q, ea.Q, rtol=0, atol=1e-8 * np.abs(ea.Q).max())
+
+
+@pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")
+def test_random141_path_same_equilibria_with_pardiso_and_krylov():
+    """PARDISO path: GMRES with the kept factor and the sliding stiffness of Newton's
+    tangent (both on by default for sparse systems) against the dense LU path."""
+    dense, _ = random141_path("lapack-lu")
+    sparse, ws = random141_path("pardiso")
+    assert ws.linear.kind == "pardiso" and ws.linear.krylov_solves > 0
+    assert_same_equilibria(dense, sparse)
 
 
 def test_sliding_stiffness_changes_the_path_not_the_equilibria():

@@ -28,7 +28,7 @@ from gem.solver import assembly
 from gem.solver.kinematics import ContactState
 from gem.solver.linear import AmgPreconditioner
 from gem.solver.path import make_workspace
-from tests.test_gem_linear import random141_short
+from tests.test_gem_linear import assert_same_equilibria, random141_path, random141_short
 
 
 def test_rigid_body_modes_are_the_null_space_of_a_free_cluster():
@@ -63,29 +63,15 @@ def test_rigid_body_modes_are_the_null_space_of_a_free_cluster():
     assert np.abs(K @ wrong).max() > 1e-3 * scale
 
 
-def _path(scene, pk, targets, frozen, kind):
-    settings = replace(solver_settings(scene), linear_solver=kind)
-    ws = make_workspace(solver_model(scene, pk), settings, frozen)
-    outs = [out for out, _m in scene_path(scene, pk, targets, ws)]
-    assert all(o.converged for o in outs), [o.reason for o in outs]
-    return outs, ws
-
-
 def test_amg_krylov_reaches_the_dense_equilibria_on_random141():
     """random141, 4 consolidation and 6 shear stages (contacts slide): every equilibrium
     of AMG-Krylov is dense LU's to the Newton tolerance (strains to 1e-6 of their size,
     the boundary virial to 1e-8), and its residual is below the tolerance."""
-    scene, pk, targets, frozen = random141_short()
-    dense, _ = _path(scene, pk, targets, frozen, "lapack-lu")
-    amg, ws = _path(scene, pk, targets, frozen, "amg-krylov")
+    dense, _ = random141_path("lapack-lu")
+    amg, ws = random141_path("amg-krylov")
     assert ws.linear.kind == "amg-krylov" and ws.linear.krylov_iterations > 0
-    assert len(dense) == len(amg)
-    for a, b in zip(dense, amg):
-        ea, eb = a.equilibrium, b.equilibrium
-        scale = np.abs(ea.strain).max()
-        np.testing.assert_allclose(eb.strain, ea.strain, rtol=0, atol=1e-6 * scale)
-        np.testing.assert_allclose(eb.Q, ea.Q, rtol=0, atol=1e-8 * np.abs(ea.Q).max())
-        assert b.residual <= scene.data["gem"]["tolerance"]
+    assert_same_equilibria(dense, amg)
+    assert all(b.residual <= 1e-10 for b in amg)  # the scene's Newton tolerance
 
 
 def test_amg_preconditioner_is_multilevel_and_solves_random1k():
@@ -158,3 +144,50 @@ def test_hull_margin_is_qhulls(hemisphere):
     assert cage_margin(fcc) == pytest.approx(s, abs=1e-15)
     assert abs(cage_margin(fcc[fcc[:, 2] >= 0])) <= 1e-15
     assert cage_margin(fcc[fcc[:, 2] == 0]) == -math.inf
+
+
+def test_amg_companion_is_spd_and_is_the_jacobian_without_sliding():
+    """The matrix the AMG hierarchy is built on (StageProblem.preconditioner): on random141
+    at a trial point where contacts slide, the symmetric part of its stiffness block is
+    positive definite; at the unloaded fcc14 cell in small geometry (nothing slides) it is the
+    Jacobian itself (to round-off)."""
+    from gem.core.packing import read_packing
+    from gem.core.scene import load_scene
+    from gem.solver.path import initial_equilibrium
+    from gem.solver.stage import StageProblem
+    from tests.conftest import ROOT
+
+    scene, pk, targets, frozen = random141_short()
+    settings = replace(solver_settings(scene), linear_solver="superlu")
+    model = solver_model(scene, pk)
+    ws = make_workspace(model, settings, frozen)
+    outs = [out for out, _m in scene_path(scene, pk, targets, ws)]
+    eq = outs[-1].equilibrium
+    # a trial point one elastic step towards twice the last σz: contacts slide
+    prob = StageProblem(model, settings, ws, eq, eq.pairs, eq.target * [1.0, 1.0, 2.0])
+    z0 = prob.start()
+    state = prob.evaluate(z0)
+    dz = np.linalg.solve(prob.jacobian(z0, state).toarray(), -state.residual)
+    z0 = z0 + dz
+    state = prob.evaluate(z0)
+    assert state.contacts.sliding.sum() >= 3
+    nf = ws.dofs.n_free
+    P = prob.preconditioner(z0, state).toarray()[:nf, :nf]
+    # unsymmetric only by the rotating-normal term (fn/ℓ ≪ kn); the hierarchy is built on
+    # the symmetric part, which is positive definite
+    assert np.abs(P - P.T).max() <= 1e-3 * np.abs(P).max()
+    assert np.linalg.eigvalsh(-0.5 * (P + P.T)).min() > 0
+
+    scene = load_scene(ROOT / "reference_runs" / "scenes" / "fcc14.toml", ["gem.geometry=small"])
+    pk = read_packing(scene.packing_path, touch_tol=scene.data["gem"]["touch_tol"])
+    settings = replace(solver_settings(scene), linear_solver="superlu")
+    model = solver_model(scene, pk)
+    ws = make_workspace(model, settings, np.zeros(pk.n, bool))
+    eq = initial_equilibrium(model, settings)
+    prob = StageProblem(model, settings, ws, eq, eq.pairs, np.full(3, 0.06))
+    z0 = prob.start()
+    state = prob.evaluate(z0)
+    assert not state.contacts.sliding.any()
+    J = prob.jacobian(z0, state).toarray()
+    P = prob.preconditioner(z0, state).toarray()
+    assert np.abs(J - P).max() <= 1e-14 * np.abs(J).max()  # the same D, rounded apart

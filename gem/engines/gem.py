@@ -127,10 +127,12 @@ def simulate(scene, *, progress: bool | None = None):
     from gem.core.packing import contact_pairs
     from gem.solver.path import make_workspace
 
+    # the clock includes reading and validating the packing, as a DEM engine's includes its
+    # start-up and reading its input
+    t0 = time.perf_counter()
     packing = read_packing(scene.packing_path, touch_tol=scene.data["gem"]["touch_tol"])
     targets = stage_targets(scene)
     c = scene.data["contact"]
-    t0 = time.perf_counter()
     rows, tables = [], []
     previous: set = set()
     end_reason, end_detail, end_info = None, "", {}

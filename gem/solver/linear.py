@@ -36,7 +36,7 @@ import scipy.sparse.linalg as spla
 DENSE_UP_TO = 1500  # unknowns
 ITERATIVE_FROM = 200_000  # unknowns (~3·10⁴ spheres): AMG-preconditioned Krylov from here
 ITERATIVE_MAX_ITER = 200  # a solve with a fresh AMG preconditioner
-ITERATIVE_RTOL_MIN = 1e-11  # the tightest relative residual asked of an AMG-Krylov solve
+ITERATIVE_RTOL_MIN = 1e-12  # the tightest relative residual asked of an AMG-Krylov solve
 ITERATIVE_ACCEPT = 1e-3  # an AMG-Krylov solve that stalls above its target: kept up to this
 KRYLOV_RTOL = 1e-8  # relative true residual |J x − b| / |b| a Krylov solve must reach
 KRYLOV_MIN_ITER, KRYLOV_MAX_ITER = 8, 60  # iteration budget bounds (see solve_near)
@@ -109,13 +109,15 @@ class AmgPreconditioner:
     application). The strain rows couple to every boundary sphere: left inside the AMG
     they would make three dense rows."""
 
-    def __init__(self, J, near_nullspace=None):
+    def __init__(self, J, near_nullspace=None, P=None):
+        """``P``: a symmetric positive definite companion of J (same unknowns) to build the
+        hierarchy on, when J's own symmetric part is indefinite (sliding contacts)."""
         import pyamg
 
         J = sp.csr_matrix(J)
         n = J.shape[0]
         nf = n - 3
-        A = -J[:nf, :nf]
+        A = -(J if P is None else sp.csr_matrix(P))[:nf, :nf]
         A = (0.5 * (A + A.T)).tocsr()
         B = None if near_nullspace is None else np.ascontiguousarray(near_nullspace, float)
         self.ml = pyamg.smoothed_aggregation_solver(
@@ -265,6 +267,7 @@ class LinearSolver:
         # amg-krylov: the "factor" is an AMG preconditioner; every solve is a Krylov solve
         self.iterative = kind == "amg-krylov"
         self.near_nullspace = None  # (n_free, k) or a callable giving it (rigid-body modes)
+        self.precond = None  # a callable giving the SPD matrix to build AMG on (set per solve)
         self._J = None  # the Jacobian of the kept preconditioner (iterative solves again)
         self.krylov_solves = 0  # solves answered by GMRES with the kept factor
         self.krylov_iterations = 0
@@ -291,7 +294,8 @@ class LinearSolver:
             return self._pardiso
         if self.iterative:
             B = self.near_nullspace() if callable(self.near_nullspace) else self.near_nullspace
-            return AmgPreconditioner(J, B)
+            P = self.precond() if self.precond is not None else None
+            return AmgPreconditioner(J, B, P)
         try:
             return spla.splu(sp.csc_matrix(J))
         except RuntimeError:

@@ -8,7 +8,9 @@ A *problem* supplies (as DOLFINx splits NonlinearProblem from NewtonSolver):
 - ``limit_step(z, dz) -> dz`` (a bound on one step) and ``stop_reason(z, state) -> str``
   ("" to go on): the problem's own reasons to give up early;
 - ``tangent_key(state) -> bytes``: equal keys promise nearly equal Jacobians (for the
-  stage problem: same candidate list and same stick/slip/open status of every contact).
+  stage problem: same candidate list and same stick/slip/open status of every contact);
+- optionally ``preconditioner(z, state)``: a symmetric positive definite matrix for an
+  iterative linear solver to build its preconditioner on (PETSc's P beside A).
 
 Modified Newton (``reuse_factor``): while the key stays the one of the factorisation
 kept by the linear solver — across iterations *and* calls — a step is one
@@ -78,11 +80,13 @@ def linear_rtol(history: list, tolerance: float, linear) -> float:
     """The relative linear residual to ask of an iterative step: :func:`forcing` for GMRES
     preconditioned with a kept factor; for a purely iterative solver (AMG-Krylov: every
     Newton iteration is an assembly and a Krylov solve) straight to what takes the residual
-    below a tenth of the tolerance — a stage is nearly linear between status changes, and a
-    few more Krylov iterations cost less than another Newton iteration."""
+    below a hundredth of the tolerance — a stage is nearly linear between status changes,
+    and a few more Krylov iterations cost less than another Newton iteration. (A hundredth:
+    the Krylov residual is a 2-norm relative to the right-hand side, Newton's a scaled
+    norm; at a tenth, fcc100k's stages ended one step on at 0.98 and 1.02 tolerances.)"""
     if getattr(linear, "iterative", False):
         r = history[-1]
-        return float(min(FORCING_MAX, 0.1 * tolerance / r)) if r > 0 else FORCING_MAX
+        return float(min(FORCING_MAX, 0.01 * tolerance / r)) if r > 0 else FORCING_MAX
     return forcing(history, tolerance)
 
 
@@ -124,6 +128,9 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
             # a sparse kept factor of the same pattern preconditions GMRES on J; it
             # refactorises (and records the key) only when that does not converge
             rtol = linear_rtol(history, settings.tolerance, linear)
+            if getattr(linear, "iterative", False) and hasattr(problem, "preconditioner"):
+                # what an AMG hierarchy is built on, if one is built (assembled only then)
+                linear.precond = lambda z=z, state=state: problem.preconditioner(z, state)
             dz = linear.solve_near(J, -state.residual, key, rtol)
         else:
             linear.key = key

@@ -334,6 +334,26 @@ class StageProblem:
 
     def jacobian(self, z, state: StageState):
         """d[R; G]/dz: −TᵀKT on the free rows; TᵀKT − target·dW/dε on the stress rows."""
+        return self._matrix(state, self.newton_contacts(state), self.linear.dense)
+
+    def preconditioner(self, z, state: StageState):
+        """A positive definite companion of the Jacobian for an AMG hierarchy
+        (gem.solver.linear.AmgPreconditioner): the same contacts, each with
+        kn n n + k (I − n n), k = kt sticking and SLIDING_STIFFNESS·kt sliding (and the
+        rotating-normal term, fn/ℓ ≪ kn). The symmetric part of the consistent sliding tangent is
+        indefinite (its μ kn t nᵀ coupling), and smoothed aggregation built on it does not
+        converge (random10k's first stage); the Krylov iteration runs on the Jacobian."""
+        cs = state.contacts
+        law = self.model.law
+        nn = cs.normal[:, :, None] * cs.normal[:, None, :]
+        sliding = cs.sliding | self.continued_sliding(cs)
+        k = np.where(sliding, SLIDING_STIFFNESS * law.kt, law.kt)
+        D = law.kn * nn + k[:, None, None] * (np.eye(3)[None] - nn)
+        D[~cs.active] = 0.0
+        spd = kinematics.ContactState(**{**cs.__dict__, "D": D})
+        return self._matrix(state, spd, dense=False)
+
+    def _matrix(self, state: StageState, contacts: kinematics.ContactState, dense: bool):
         t = time.perf_counter()
         nf = self.dofs.n_free
         _, dW = weights(self.model, state.strain, self.settings.small)
@@ -351,11 +371,7 @@ class StageProblem:
             )
             block += scaled
         J = self.pattern.matrix(
-            self.newton_contacts(state),
-            self.dofs.rotations,
-            block,
-            dense=self.linear.dense,
-            zero_rows=zero_rows,
+            contacts, self.dofs.rotations, block, dense=dense, zero_rows=zero_rows
         )
         self.timing.assemble_s += time.perf_counter() - t
         return J
