@@ -4,14 +4,18 @@ solve").
 - up to ``DENSE_UP_TO`` unknowns: dense LU (LAPACK getrf/getrs). On random141 (201
   unknowns) one factor + solve costs about as much as SuperLU's, without the sparse
   bookkeeping, and the system is assembled straight into a dense array.
-- above: PARDISO (MKL, called through pypardiso's library handle: :class:`Pardiso`) with
-  its fill-reducing nested-dissection ordering. The consistent sliding tangent is
-  unsymmetric, so the factorisation is LU (mtype 11), without the weighted matching
-  (iparm 13: the stage Jacobian is a stiffness, its diagonal dominates) and with the
-  symbolic analysis (ordering) kept while the sparsity pattern (the candidate list) stays
-  the same: random10k (44 475 unknowns) 4.1 s → 1.4 s per factorisation. Measured on
-  11k-sphere contact stiffnesses (Z ≈ 6): PARDISO 4.5–11 s (defaults), CHOLMOD with
-  reference BLAS 166 s, SuperLU > 240 s. Without pypardiso: SuperLU (slow at 10⁴ spheres).
+- up to ``ITERATIVE_FROM``: PARDISO (MKL's libmkl_rt as the pypardiso wheel installs it,
+  called directly: :class:`Pardiso`) with its fill-reducing nested-dissection ordering. The
+  consistent sliding tangent is unsymmetric, so the factorisation is LU (mtype 11), without
+  the weighted matching (iparm 13: the stage Jacobian is a stiffness, its diagonal
+  dominates) and with the symbolic analysis (ordering) kept while the sparsity pattern (the
+  candidate list) stays the same: random10k (44 475 unknowns) 4.1 s → 1.4 s per
+  factorisation. Measured on 11k-sphere contact stiffnesses (Z ≈ 6): PARDISO 4.5–11 s
+  (defaults), CHOLMOD with reference BLAS 166 s, SuperLU > 240 s. Without pypardiso: SuperLU
+  (slow at 10⁴ spheres).
+- from ``ITERATIVE_FROM`` (10⁵ spheres: a factorisation fits neither 8 GB nor minutes):
+  flexible GMRES preconditioned with an AMG V-cycle (:class:`AmgPreconditioner`, pyamg);
+  the hierarchy plays the kept factor's part (docs/decisions.md §8).
 
 A factorisation is kept: :meth:`LinearSolver.solve_again` back-substitutes with it, and
 :meth:`LinearSolver.solve_near` solves a *different* Jacobian of the same pattern (a few
