@@ -191,3 +191,21 @@ def test_amg_companion_is_spd_and_is_the_jacobian_without_sliding():
     J = prob.jacobian(z0, state).toarray()
     P = prob.preconditioner(z0, state).toarray()
     assert np.abs(J - P).max() <= 1e-14 * np.abs(J).max()  # the same D, rounded apart
+
+
+def test_every_linear_solver_is_a_scene_choice():
+    """gem.linear_solver accepts exactly "auto" and the solver's kinds (gem.core cannot
+    import gem.solver, so the scene schema lists them itself: this keeps the two lists one),
+    and "auto" chooses one of them at every size."""
+    from gem.core.errors import BadInput
+    from gem.core.scene import load_scene
+    from gem.solver.linear import DENSE_UP_TO, ITERATIVE_FROM, KINDS, choose
+    from tests.conftest import ROOT
+
+    path = ROOT / "reference_runs" / "scenes" / "fcc14.toml"
+    for kind in ("auto",) + KINDS:
+        assert load_scene(path, [f"gem.linear_solver={kind}"]).data["gem"]["linear_solver"] == kind
+    with pytest.raises(BadInput):
+        load_scene(path, ["gem.linear_solver=cholmod"])
+    for size in (3, DENSE_UP_TO, DENSE_UP_TO + 1, ITERATIVE_FROM - 1, ITERATIVE_FROM):
+        assert choose(size) in KINDS

@@ -227,6 +227,16 @@ def _contact_law(
     return normal, branch, dist, overlap, active, fn, ft, ft_trial, sliding, slip, D, geo
 
 
+def spring_tangent(cs: ContactState, kn: float, kt) -> ContactState:
+    """``cs`` with the tangent of its springs as if none slid: D = kn n n + kt (I − n n)
+    (``kt`` a scalar or one value per contact), 0 on contacts that do not touch."""
+    nn = cs.normal[:, :, None] * cs.normal[:, None, :]
+    kt = np.broadcast_to(np.asarray(kt, float), cs.fn.shape)
+    D = kn * nn + kt[:, None, None] * (np.eye(3)[None] - nn)
+    D[~cs.active] = 0.0
+    return ContactState(**{**cs.__dict__, "D": D})
+
+
 @njit(cache=True, inline="always")
 def _rotate_to(v, a, b):
     """In place: rotate v by the smallest rotation taking unit a onto unit b — how a DEM

@@ -271,7 +271,6 @@ class LinearSolver:
         # amg-krylov: the "factor" is an AMG preconditioner; every solve is a Krylov solve
         self.iterative = kind == "amg-krylov"
         self.near_nullspace = None  # (n_free, k) or a callable giving it (rigid-body modes)
-        self.precond = None  # a callable giving the SPD matrix to build AMG on (set per solve)
         self._J = None  # the Jacobian of the kept preconditioner (iterative solves again)
         self.krylov_solves = 0  # solves answered by GMRES with the kept factor
         self.krylov_iterations = 0
@@ -283,7 +282,7 @@ class LinearSolver:
     def dense(self) -> bool:
         return self.kind == "lapack-lu"
 
-    def _factorise(self, J):
+    def _factorise(self, J, precond=None):
         if self.kind == "lapack-lu":
             # LAPACK directly: scipy.linalg.lu_factor / lu_solve add 60 µs of argument
             # checks per call, twice a back-substitution of random141's 201 unknowns
@@ -298,7 +297,7 @@ class LinearSolver:
             return self._pardiso
         if self.iterative:
             B = self.near_nullspace() if callable(self.near_nullspace) else self.near_nullspace
-            P = self.precond() if self.precond is not None else None
+            P = precond() if precond is not None else None
             return AmgPreconditioner(J, B, P)
         try:
             return spla.splu(sp.csc_matrix(J))
@@ -309,25 +308,24 @@ class LinearSolver:
         if self.kind == "lapack-lu":
             x, info = lapack.dgetrs(factor[0], factor[1], rhs)
             return x if info == 0 else None
-        if self.kind == "pardiso":
-            return factor.solve(rhs)
-        return factor.solve(rhs)
+        return factor.solve(rhs)  # Pardiso, SuperLU and AmgPreconditioner alike
 
     def _iterative_rtol(self, rtol) -> float:
         return KRYLOV_RTOL if rtol is None else max(rtol, ITERATIVE_RTOL_MIN)
 
-    def solve(self, J, rhs, rtol=None) -> np.ndarray | None:
+    def solve(self, J, rhs, rtol=None, precond=None) -> np.ndarray | None:
         """Factor J and solve J x = rhs; None when even the shifted system is singular.
-        ``rtol``: the relative residual an iterative solver is asked for."""
+        ``rtol``: the relative residual an iterative solver is asked for; ``precond``: a
+        callable giving the matrix to build an AMG hierarchy on (None: J itself)."""
         t = time.perf_counter()
         try:
-            factor = self._factorise(J)
+            factor = self._factorise(J, precond)
             if factor is None:
                 self.regularised += 1
                 diag = np.abs(J.diagonal())
                 shift = 1e-10 * max(diag.max() if len(diag) else 1.0, 1.0)
                 eye = np.eye(J.shape[0]) if self.dense else sp.eye(J.shape[0], format="csc")
-                factor = self._factorise(J + shift * eye)
+                factor = self._factorise(J + shift * eye, precond)
             self.factorizations += 1
             self._factor = factor
             self._pattern_of_factor = None if self.dense else (J.shape, J.indptr, J.indices)
@@ -356,7 +354,7 @@ class LinearSolver:
             np.array_equal(J.indptr, kept[1]) and np.array_equal(J.indices, kept[2])
         )
 
-    def solve_near(self, J, rhs, key=None, rtol=None) -> np.ndarray | None:
+    def solve_near(self, J, rhs, key=None, rtol=None, precond=None) -> np.ndarray | None:
         """Solve J x = rhs for a Jacobian close to the kept factor's (same pattern, a few
         contact statuses changed): GMRES on J M⁻¹ (right preconditioning, so its residual
         is the true one) with M the kept factor, accepted when |J x − rhs| ≤ rtol |rhs|
@@ -376,7 +374,7 @@ class LinearSolver:
                 return x
             self.krylov_fallbacks += 1
         self.key = key
-        return self.solve(J, rhs, rtol)
+        return self.solve(J, rhs, rtol, precond)
 
     def _krylov(self, J, rhs, rtol, budget=None):
         t = time.perf_counter()

@@ -26,6 +26,7 @@ The solver returns the last state, so the caller never recomputes it.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -128,10 +129,11 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
             # a sparse kept factor of the same pattern preconditions GMRES on J; it
             # refactorises (and records the key) only when that does not converge
             rtol = linear_rtol(history, settings.tolerance, linear)
+            precond = None
             if getattr(linear, "iterative", False) and hasattr(problem, "preconditioner"):
                 # what an AMG hierarchy is built on, if one is built (assembled only then)
-                linear.precond = lambda z=z, state=state: problem.preconditioner(z, state)
-            dz = linear.solve_near(J, -state.residual, key, rtol)
+                precond = functools.partial(problem.preconditioner, z, state)
+            dz = linear.solve_near(J, -state.residual, key, rtol, precond)
         else:
             linear.key = key
             dz = linear.solve(J, -state.residual)

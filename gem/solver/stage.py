@@ -345,13 +345,9 @@ class StageProblem:
         converge (random10k's first stage); the Krylov iteration runs on the Jacobian."""
         cs = state.contacts
         law = self.model.law
-        nn = cs.normal[:, :, None] * cs.normal[:, None, :]
         sliding = cs.sliding | self.continued_sliding(cs)
         k = np.where(sliding, SLIDING_STIFFNESS * law.kt, law.kt)
-        D = law.kn * nn + k[:, None, None] * (np.eye(3)[None] - nn)
-        D[~cs.active] = 0.0
-        spd = kinematics.ContactState(**{**cs.__dict__, "D": D})
-        return self._matrix(state, spd, dense=False)
+        return self._matrix(state, kinematics.spring_tangent(cs, law.kn, k), dense=False)
 
     def _matrix(self, state: StageState, contacts: kinematics.ContactState, dense: bool):
         t = time.perf_counter()
@@ -612,11 +608,7 @@ def stress_strain_tangent(model: Model, settings: Settings, ws: Workspace, eq: E
     for elastic in (False, True):
         state = cs
         if elastic:
-            n = cs.normal
-            P = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
-            D = model.law.kn * n[:, :, None] * n[:, None, :] + model.law.kt * P
-            D[~cs.active] = 0.0
-            state = kinematics.ContactState(**{**cs.__dict__, "D": D})
+            state = kinematics.spring_tangent(cs, model.law.kn, model.law.kt)
         J = pattern.matrix(state, ws.dofs.rotations, -target[:, None] * dW, dense=False)
         Jff, Jfs, Jsf, Jss = J[:nf, :nf], J[:nf, nf:], J[nf:, :nf], J[nf:, nf:].toarray()
         if not elastic and 0 < nf <= 3000:
