@@ -52,10 +52,11 @@ def test_krylov_with_kept_factor_matches_fresh_factorisation(kind):
     A, b = stiffness()
     lin = LinearSolver(kind)
     lin.solve(A, b)
+    refined = lin.krylov_solves  # a single-precision PARDISO factor's answer is refined
     B = perturbed(A, [3, 50, 51, 400])
     x = lin.solve_near(B, b, key=b"new")
     exact = spla.spsolve(B, b)
-    assert lin.krylov_solves == 1 and lin.krylov_fallbacks == 0
+    assert lin.krylov_solves == refined + 1 and lin.krylov_fallbacks == 0
     assert lin.factorizations == 1  # the old factor was enough
     assert np.linalg.norm(B @ x - b) <= KRYLOV_RTOL * np.linalg.norm(b)
     np.testing.assert_allclose(x, exact, rtol=0, atol=1e2 * KRYLOV_RTOL * np.abs(exact).max())
@@ -88,6 +89,59 @@ def test_pardiso_analyses_a_pattern_once():
     C, c = stiffness(seed=1)  # another pattern
     np.testing.assert_allclose(C @ lin.solve(C, c), c, atol=1e-10 * np.abs(c).max())
     assert lin._pardiso.analyses == 2
+
+
+@pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")
+def test_single_precision_factor_refined_to_double_precision_answers():
+    """PARDISO factors in single precision: one raw back-substitution leaves a relative
+    residual far above double round-off (it is a preconditioner), the solver's answer is
+    refined by GMRES to KRYLOV_RTOL."""
+    from gem.solver.linear import Pardiso
+
+    A, b = stiffness()
+    raw = Pardiso(single=True)
+    raw.factorize(A)
+    assert np.linalg.norm(A @ raw.solve(b) - b) > 1e-12 * np.linalg.norm(b)
+    lin = LinearSolver("pardiso")
+    x = lin.solve(A, b)
+    assert lin.single and lin.krylov_solves == 1 and lin.precision_fallbacks == 0
+    assert np.linalg.norm(A @ x - b) <= KRYLOV_RTOL * np.linalg.norm(b)
+
+
+@pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")
+def test_single_precision_too_coarse_falls_back_to_double():
+    """A 1-D Laplacian shifted to within 10⁻¹⁰ of singular (condition number ~4·10¹⁰,
+    beyond single precision's 1/ε ≈ 1.7·10⁷): refinement of the single-precision factor
+    fails, the solver refactorises in double precision and stays there."""
+    n = 600
+    lam_min = 2.0 - 2.0 * np.cos(np.pi / (n + 1))
+    A = sp.diags([-1.0, 2.0 - lam_min + 1e-10, -1.0], [-1, 0, 1], shape=(n, n)).tocsc()
+    A.sort_indices()
+    b = np.random.default_rng(2).standard_normal(n)
+    lin = LinearSolver("pardiso")
+    x = lin.solve(A, b)
+    assert lin.precision_fallbacks == 1 and not lin.single and not lin._pardiso.single
+    assert np.linalg.norm(A @ x - b) <= 1e-6 * np.linalg.norm(b)
+
+
+@pytest.mark.parametrize("kind", SPARSE)
+def test_factor_refreshed_once_it_has_cost_a_factorisation(kind):
+    """Ski rental: GMRES on the kept factor until its iterations add up to
+    FACTOR_IN_SOLVES back-substitutions; the next Jacobian is factorised without trying."""
+    from gem.solver.linear import FACTOR_IN_SOLVES
+
+    A, b = stiffness()
+    lin = LinearSolver(kind)
+    lin.solve(A, b)
+    B = perturbed(A, [3, 50, 51, 400])
+    while lin.krylov_since_factor < FACTOR_IN_SOLVES:
+        before = lin.krylov_solves
+        lin.solve_near(B, b, key=b"near")
+        assert lin.krylov_solves == before + 1 and lin.factorizations == 1
+    x = lin.solve_near(B, b, key=b"near")
+    assert lin.factorizations == 2 and lin.krylov_fallbacks == 0 and lin.key == b"near"
+    assert lin.krylov_since_factor <= 3  # reset (a single-precision factor is refined)
+    assert np.linalg.norm(B @ x - b) <= KRYLOV_RTOL * np.linalg.norm(b)
 
 
 def test_dense_solver_never_uses_krylov():

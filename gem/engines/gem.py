@@ -280,6 +280,9 @@ def simulate(scene, *, progress: bool | None = None):
             "krylov_solves": ws.linear.krylov_solves,
             "krylov_iterations": ws.linear.krylov_iterations,
             "krylov_fallbacks": ws.linear.krylov_fallbacks,
+            # PARDISO's factors: single precision (refined by GMRES) unless that failed once
+            "factor_precision": "single" if ws.linear.single else "double",
+            "precision_fallbacks": ws.linear.precision_fallbacks,
         },
         slip_eps=1e-9,
     )

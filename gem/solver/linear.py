@@ -43,8 +43,12 @@ ITERATIVE_MAX_ITER = 200  # a solve with a fresh AMG preconditioner
 ITERATIVE_RTOL_MIN = 1e-12  # the tightest relative residual asked of an AMG-Krylov solve
 ITERATIVE_ACCEPT = 1e-3  # an AMG-Krylov solve that stalls above its target: kept up to this
 KRYLOV_RTOL = 1e-8  # relative true residual |J x − b| / |b| a Krylov solve must reach
-KRYLOV_MIN_ITER, KRYLOV_MAX_ITER = 8, 60  # iteration budget bounds (see solve_near)
-KRYLOV_BUDGET = 0.75  # GMRES iterations allowed: this × (factorisation / back-substitution)
+# A sparse factorisation costs about this many back-substitutions (PARDISO on this machine:
+# random1k 50, random10k 63, fcc10k 95). A count, not a clock, so that which steps are
+# Krylov steps — and so the answer's last digits — do not depend on the machine's load.
+FACTOR_IN_SOLVES = 60
+KRYLOV_BUDGET = 45  # GMRES iterations one solve may take with a kept factor (¾ of the above)
+PARDISO_SINGLE = True  # single-precision PARDISO factors, refined by GMRES (class Pardiso)
 
 
 def single_blas_thread(kind: str):
@@ -162,21 +166,30 @@ class Pardiso:
 
     Takes CSC matrices as the scatter builds them (read as CSR of Aᵀ, solved transposed:
     no format conversion) and keeps the 1-based index arrays of the analysed pattern, so a
-    refactorisation of new values on the same pattern is phase 22 only."""
+    refactorisation of new values on the same pattern is phase 22 only.
 
-    def __init__(self):
+    ``single``: factor and back-substitute in single precision (iparm 28). The factor is then
+    a preconditioner, not a solver — :class:`LinearSolver` always refines its answers by
+    GMRES in double precision. Measured on random10k's stage Jacobian (44 475 unknowns,
+    nnz(LU) 3.8·10⁷): factorisation 2.1–2.3 s → 1.0–1.2 s, back-substitution 36 → 28 ms,
+    relative residual of one solve 6·10⁻⁵."""
+
+    def __init__(self, single: bool = False):
         self._pardiso = _mkl_pardiso()
+        self.single = single
+        self.dtype = np.float32 if single else np.float64
         self.pt = np.zeros(64, np.int64)
         self.iparm = np.zeros(64, np.int32)
         ip = self.iparm  # 0-based here; the MKL manual's iparm(k) is ip[k-1]
         ip[0] = 1  # no solver defaults
         ip[1] = 2  # METIS nested dissection
         ip[7] = 0  # iterative refinement (2 steps) only after perturbed pivots
-        ip[9] = 13  # pivot perturbation 1e-13
+        ip[9] = 6 if single else 13  # pivot perturbation 1e-6 / 1e-13
         ip[10] = 1  # scaling
         ip[11] = 2  # CSC given as CSR of the transpose: solve Aᵀ x = b for that matrix
         ip[12] = 0  # no weighted matching
         ip[17] = -1  # report nnz(LU)
+        ip[27] = 1 if single else 0  # precision of the factor and of the solves
         self.n = 0
         self._ia = self._ja = None
         self._pattern = None  # (indptr, indices) analysed
@@ -187,11 +200,11 @@ class Pardiso:
         import ctypes
 
         n = self.n
-        b = np.zeros(n) if b is None else np.asfortranarray(b, float)
+        b = np.zeros(n, self.dtype) if b is None else np.asfortranarray(b, self.dtype)
         x = np.zeros_like(b)
         err = ctypes.c_int32(0)
         i32 = ctypes.POINTER(ctypes.c_int32)
-        f64 = ctypes.POINTER(ctypes.c_double)
+        real = ctypes.c_void_p  # float or double, as iparm 28 says
         self._pardiso(
             self.pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
             ctypes.byref(ctypes.c_int32(1)),
@@ -199,20 +212,20 @@ class Pardiso:
             ctypes.byref(ctypes.c_int32(11)),
             ctypes.byref(ctypes.c_int32(phase)),
             ctypes.byref(ctypes.c_int32(n)),
-            data.ctypes.data_as(f64),
+            real(data.ctypes.data),
             self._ia.ctypes.data_as(i32),
             self._ja.ctypes.data_as(i32),
             np.zeros(1, np.int32).ctypes.data_as(i32),
             ctypes.byref(ctypes.c_int32(1 if b.ndim == 1 else b.shape[1])),
             self.iparm.ctypes.data_as(i32),
             ctypes.byref(ctypes.c_int32(0)),
-            b.ctypes.data_as(f64),
-            x.ctypes.data_as(f64),
+            real(b.ctypes.data),
+            real(x.ctypes.data),
             ctypes.byref(err),
         )
         if err.value != 0:
             raise RuntimeError(f"PARDISO error {err.value} in phase {phase}")
-        return x
+        return x.astype(np.float64, copy=False)
 
     def same_pattern(self, A) -> bool:
         if self._pattern is None or A.shape[0] != self.n:
@@ -231,10 +244,10 @@ class Pardiso:
             self._ia = (A.indptr + 1).astype(np.int32)
             self._ja = (A.indices + 1).astype(np.int32)
             self._pattern = (A.indptr, A.indices)
-            self._data = np.ascontiguousarray(A.data, float)
+            self._data = np.ascontiguousarray(A.data, self.dtype)
             self._call(11, self._data)
             self.analyses += 1
-        self._data = np.ascontiguousarray(A.data, float)
+        self._data = np.ascontiguousarray(A.data, self.dtype)
         self._call(22, self._data)
 
     def solve(self, b) -> np.ndarray:
@@ -275,8 +288,10 @@ class LinearSolver:
         self.krylov_solves = 0  # solves answered by GMRES with the kept factor
         self.krylov_iterations = 0
         self.krylov_fallbacks = 0  # GMRES gave up: refactorised
-        self.factor_s = 0.0  # time of the last factorisation (sets the GMRES budget)
-        self.back_s = 0.0  # time of the last back-substitution
+        # PARDISO in single precision until a refined solve fails once, then in double
+        self.single = kind == "pardiso" and PARDISO_SINGLE
+        self.precision_fallbacks = 0
+        self.krylov_since_factor = 0  # GMRES iterations on the kept factor (see solve_near)
 
     @property
     def dense(self) -> bool:
@@ -291,8 +306,8 @@ class LinearSolver:
                 return None
             return lu, piv
         if self.kind == "pardiso":
-            if self._pardiso is None:
-                self._pardiso = Pardiso()
+            if self._pardiso is None or self._pardiso.single != self.single:
+                self._pardiso = Pardiso(single=self.single)
             self._pardiso.factorize(J)
             return self._pardiso
         if self.iterative:
@@ -313,6 +328,9 @@ class LinearSolver:
     def _iterative_rtol(self, rtol) -> float:
         return KRYLOV_RTOL if rtol is None else max(rtol, ITERATIVE_RTOL_MIN)
 
+    def _factor_rtol(self, rtol) -> float:
+        return KRYLOV_RTOL if rtol is None else max(rtol, KRYLOV_RTOL)
+
     def solve(self, J, rhs, rtol=None, precond=None) -> np.ndarray | None:
         """Factor J and solve J x = rhs; None when even the shifted system is singular.
         ``rtol``: the relative residual an iterative solver is asked for; ``precond``: a
@@ -327,24 +345,26 @@ class LinearSolver:
                 eye = np.eye(J.shape[0]) if self.dense else sp.eye(J.shape[0], format="csc")
                 factor = self._factorise(J + shift * eye, precond)
             self.factorizations += 1
+            self.krylov_since_factor = 0
             self._factor = factor
             self._pattern_of_factor = None if self.dense else (J.shape, J.indptr, J.indices)
-            self.factor_s = time.perf_counter() - t
             if factor is None:
                 return None
-            t1 = time.perf_counter()
-            if not self.iterative:
+            if not self.iterative and not self.single:
                 self.solves += 1
-                x = self._back(factor, rhs)
-                self.back_s = time.perf_counter() - t1
-                return x
+                return self._back(factor, rhs)
             self._J = J
-            factor.solve(rhs)  # times one application (it sets the Krylov budgets)
-            self.back_s = time.perf_counter() - t1
         finally:
             self.solve_s += time.perf_counter() - t
         # (_krylov adds its own time)
-        return self._krylov(J, rhs, self._iterative_rtol(rtol), ITERATIVE_MAX_ITER)
+        if self.iterative:
+            return self._krylov(J, rhs, self._iterative_rtol(rtol), ITERATIVE_MAX_ITER)
+        x = self._krylov(J, rhs, self._factor_rtol(rtol))  # a single-precision factor
+        if x is None:  # refinement failed on a fresh factor: double precision from here on
+            self.precision_fallbacks += 1
+            self.single = False
+            return self.solve(J, rhs, rtol, precond)
+        return x
 
     def _same_pattern(self, J) -> bool:
         kept = getattr(self, "_pattern_of_factor", None)
@@ -359,16 +379,18 @@ class LinearSolver:
         contact statuses changed): GMRES on J M⁻¹ (right preconditioning, so its residual
         is the true one) with M the kept factor, accepted when |J x − rhs| ≤ rtol |rhs|
         (Newton's forcing term, gem.solver.newton.forcing; KRYLOV_RTOL when not given, and
-        never tighter). Iteration budget: what a factorisation costs in back-substitutions
-        (KRYLOV_BUDGET of it), within [KRYLOV_MIN_ITER, KRYLOV_MAX_ITER]; abandoned as soon
-        as the rate so far would need more than 1.5 budgets. Otherwise (or without a kept
-        sparse factor of this pattern) factor J, which then becomes the kept one, for
-        ``key``."""
-        if self.krylov and self._factor is not None and self._same_pattern(J):
-            if self.iterative:
-                tol = self._iterative_rtol(rtol)
-            else:
-                tol = KRYLOV_RTOL if rtol is None else max(rtol, KRYLOV_RTOL)
+        never tighter), within KRYLOV_BUDGET iterations; abandoned as soon as the rate so far
+        would need more than 1.5 budgets. Otherwise (or without a kept sparse factor of this
+        pattern) factor J, which then becomes the kept one, for ``key``.
+
+        A factor that has already cost a factorisation's worth of GMRES iterations
+        (FACTOR_IN_SOLVES) is refreshed (the ski-rental rule: at most twice the cost of the
+        better choice in hindsight). Why: a factor from a few stages back keeps converging,
+        slowly — random10k's shear stages took 88 iterations each on a consolidation-stage
+        factor, where a fresh one needs a few per Newton step."""
+        stale = not self.iterative and self.krylov_since_factor >= FACTOR_IN_SOLVES
+        if self.krylov and self._factor is not None and not stale and self._same_pattern(J):
+            tol = self._iterative_rtol(rtol) if self.iterative else self._factor_rtol(rtol)
             x = self._krylov(J, rhs, tol)
             if x is not None:
                 return x
@@ -384,9 +406,7 @@ class LinearSolver:
             if bnorm == 0.0:
                 return np.zeros_like(b)
             if budget is None:
-                per = max(self.back_s, 1e-6)
-                budget = KRYLOV_BUDGET * self.factor_s / per
-                budget = int(np.clip(budget, KRYLOV_MIN_ITER, KRYLOV_MAX_ITER))
+                budget = KRYLOV_BUDGET
             factor, n = self._factor, J.shape[0]
             # flexible GMRES (right-preconditioned, no restart): V the Arnoldi basis of
             # J M⁻¹, Z = M⁻¹ V; its least-squares residual is the true one (exact arithmetic)
@@ -420,6 +440,7 @@ class LinearSolver:
                 V[j + 1] = w / H[j + 1, j]
             self.solves += k
             self.krylov_iterations += k
+            self.krylov_since_factor += k
             if y is None or (stalled and not self.iterative):
                 return None
             x = Z[:k].T @ y
@@ -436,12 +457,15 @@ class LinearSolver:
             self.solve_s += time.perf_counter() - t
 
     def solve_again(self, rhs, rtol=None) -> np.ndarray | None:
-        """Back-substitution with the last factorisation (iterative: a Krylov solve of the
-        kept preconditioner's Jacobian, i.e. the same modified-Newton step)."""
+        """Back-substitution with the last factorisation (iterative, or a single-precision
+        factor: a Krylov solve of the kept factor's Jacobian, i.e. the same modified-Newton
+        step)."""
         if self._factor is None:
             return None
         if self.iterative:
             return self._krylov(self._J, rhs, self._iterative_rtol(rtol), ITERATIVE_MAX_ITER)
+        if self.single:
+            return self._krylov(self._J, rhs, self._factor_rtol(rtol))
         t = time.perf_counter()
         try:
             self.solves += 1
