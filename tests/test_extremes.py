@@ -2,7 +2,8 @@
 
 Problem: each row of ``gem.studies.extremes.ROWS`` on GEM. Answer: no cell is a workbench
 failure (no NaN in any output, no traceback); degenerate input exits 2 naming the value;
-barely separated spheres end with "no contact"; 89° friction never slides; every other
+barely separated spheres close their gaps and complete the path as the touching cell does;
+89° friction never slides; every other
 row either converges or reports a loss of stability — never a hang (per-cell time limit).
 """
 
@@ -33,7 +34,11 @@ def test_degenerate_input_is_exit_2(column):
 
 
 def test_specific_outcomes(column):
-    assert "no contact" in column["barely separated"].outcome
+    assert (
+        column["barely separated"].outcome.split(" (")[0]
+        == (column["exactly touching"].outcome.split(" (")[0])
+    )
+    assert column["barely separated"].outcome.startswith("converged: path complete")
     assert (
         column["friction 89°"].outcome.startswith("converged:")
         and "0 slip onsets" in column["friction 89°"].outcome

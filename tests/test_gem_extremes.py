@@ -14,7 +14,8 @@ Problems (fcc14, μσ = 0 unless stated) and the outcome each must give:
 - an increment 100× the scene's (Δσz = 6): the one shear stage is past the peak, the
   sub-steps cannot reach it, the path ends cleanly after consolidation;
 - loading well past the peak: the path ends at a recorded stage, nothing after it;
-- barely separated spheres (gaps 1e-6·d): no contact carries load — a clear end.
+- barely separated spheres (gaps 1e-6·d): the gaps are closed by an isotropic compression
+  of the whole packing first, and the path is the touching cell's.
 """
 
 import numpy as np
@@ -103,10 +104,25 @@ def test_loading_past_the_peak_stops_at_the_last_equilibrium(fcc14_scene):
     assert stages["stress_ratio"].iloc[-1] > 0.5
 
 
-def test_barely_separated_spheres(tmp_path):
-    p = fcc14(0.02)
-    sep = Packing(pos=p.pos * (1 + 1e-6), radius=p.radius, boundary=p.boundary)
-    scene = load_scene(write_scene(tmp_path, sep, kn=142.2, kt=99.54, p0=5.0, iso_increment=0.06))
-    stages, contacts, meta = simulate(scene, progress=False)
-    assert meta["end_reason"] == "no_equilibrium" and len(stages) == 0
-    assert "no contact" in meta["end_detail"]
+def test_barely_separated_spheres_close_onto_the_touching_path(tmp_path):
+    """fcc14 scaled apart by 1 + δ, δ = 1e-6 (no pair touches): GEM first compresses the
+    whole packing isotropically by ε* = δ/(1 + δ), which makes it exactly the touching cell,
+    then follows that cell's path. Positions X(1 + δ)(1 − e) = X(1 − e_touch), so the strains
+    are e = ε* + e_touch/(1 + δ), and τoct/p and the end are the touching cell's."""
+    p, delta = fcc14(0.02), 1e-6
+    sep = Packing(pos=p.pos * (1 + delta), radius=p.radius, boundary=p.boundary)
+    common = dict(kn=142.2, kt=99.54, p0=5.0, iso_increment=0.5, max_stages=60)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    touching = simulate(load_scene(write_scene(tmp_path / "a", p, **common)), progress=False)
+    apart = simulate(load_scene(write_scene(tmp_path / "b", sep, **common)), progress=False)
+    (st_t, _, meta_t), (st_s, contacts, meta_s) = touching, apart
+    eps = delta / (1 + delta)
+    assert meta_t["model"]["closing_strain"] is None
+    assert meta_s["model"]["closing_strain"] == pytest.approx(eps, rel=1e-9)
+    assert meta_s["end_reason"] == meta_t["end_reason"] and len(st_s) == len(st_t) > 60
+    assert_allclose(st_s["stress_ratio"], st_t["stress_ratio"], rtol=0, atol=1e-9)
+    for k in ("ex", "ey", "ez"):
+        scale = np.abs(st_t[k]).max()
+        assert_allclose(st_s[k], eps + st_t[k] / (1 + delta), rtol=0, atol=1e-8 * scale)
+    no_nan(st_s, contacts)

@@ -125,7 +125,7 @@ def end_of_path(scene, targets, last_ok: int) -> tuple[str, str]:
 def simulate(scene, *, progress: bool | None = None):
     """Run the scene; returns (stages DataFrame, contacts DataFrame, meta dict)."""
     from gem.core.packing import contact_pairs
-    from gem.solver.path import make_workspace
+    from gem.solver.path import closing_strain, initial_equilibrium, make_workspace
 
     # the clock includes reading and validating the packing, as a DEM engine's includes its
     # start-up and reading its input
@@ -145,17 +145,21 @@ def simulate(scene, *, progress: bool | None = None):
     touching, _ = contact_pairs(packing.pos, packing.radius, scene.data["gem"]["touch_tol"])
     model = solver_model(scene, packing)
     settings = solver_settings(scene)
+    closing = None  # the strain that closes a packing with no contact (gem.solver.path)
+    if len(touching) == 0:
+        closing = closing_strain(model, initial_equilibrium(model, settings).pairs)
     frozen = np.zeros(packing.n, bool)
     frozen[packing.rattlers] = True
     ws = make_workspace(model, settings, frozen)
     detached_spans: list[dict] = []  # runs of stages with the same detached spheres
     for out, model in scene_path(scene, packing, targets, ws):
         total_iterations += out.iterations
-        if not out.converged and len(touching) == 0:
+        if not out.converged and not rows and closing is not None:
             end_reason = "no_equilibrium"
             end_detail = (
-                "no contact in the initial packing (no pair within gem.touch_tol of touching): "
-                "nothing carries load, a quasi-static method cannot start"
+                "no contact in the initial packing (no pair within gem.touch_tol of touching):"
+                f" its gaps closed by an isotropic strain of {closing:.6g}, stage 1 has no "
+                f"equilibrium: {out.reason}"
             )
             break
         if not out.converged:
@@ -265,6 +269,9 @@ def simulate(scene, *, progress: bool | None = None):
             "until a contact of theirs carries load (docs/model.md, detachment)",
             "detached_spheres": [s for s in detached_spans if s["spheres"]],
             "regularised_linear_solves": ws.linear.regularised,
+            # a packing with no contact: the isotropic strain of every sphere that closed its
+            # first gap before stage 1 (included in the strains recorded; null: none needed)
+            "closing_strain": closing,
         },
         timing={
             "evaluate_s": ws.timing.evaluate_s,
