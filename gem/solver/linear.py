@@ -10,9 +10,10 @@ solve").
   the weighted matching (iparm 13: the stage Jacobian is a stiffness, its diagonal
   dominates) and with the symbolic analysis (ordering) kept while the sparsity pattern (the
   candidate list) stays the same: random10k (44 475 unknowns) 4.1 s → 1.4 s per
-  factorisation. Measured on 11k-sphere contact stiffnesses (Z ≈ 6): PARDISO 4.5–11 s
-  (defaults), CHOLMOD with reference BLAS 166 s, SuperLU > 240 s. Without pypardiso: SuperLU
-  (slow at 10⁴ spheres).
+  factorisation. The factor is single precision (half the time again) and every answer is
+  refined by GMRES in double precision (``PARDISO_SINGLE``, :class:`Pardiso`). Measured on
+  11k-sphere contact stiffnesses (Z ≈ 6): PARDISO 4.5–11 s (defaults), CHOLMOD with
+  reference BLAS 166 s, SuperLU > 240 s. Without pypardiso: SuperLU (slow at 10⁴ spheres).
 - from ``ITERATIVE_FROM`` (10⁵ spheres: a factorisation fits neither 8 GB nor minutes):
   flexible GMRES preconditioned with an AMG V-cycle (:class:`AmgPreconditioner`, pyamg);
   the hierarchy plays the kept factor's part (docs/decisions.md §8).
@@ -20,8 +21,9 @@ solve").
 A factorisation is kept: :meth:`LinearSolver.solve_again` back-substitutes with it, and
 :meth:`LinearSolver.solve_near` solves a *different* Jacobian of the same pattern (a few
 contact statuses changed) by GMRES preconditioned with it, refactorising only when the
-Krylov iteration does not reach Newton's forcing term within the iterations a factorisation
-would cost (docs/model.md, "GEM stage solve"). Dense systems always refactorise.
+Krylov iteration does not reach Newton's forcing term within KRYLOV_BUDGET iterations, or
+once the kept factor has cost a factorisation's worth of them (FACTOR_IN_SOLVES;
+docs/model.md, "GEM stage solve"). Dense systems always refactorise.
 Singular systems (a zero-energy mode, e.g. a sphere spinning about the line of two
 opposite contacts) get a tiny diagonal shift; only Newton's path changes, the equilibrium
 is judged on the unshifted residual.
