@@ -160,3 +160,16 @@ def test_stiff_springs_run_the_whole_path():
     assert run.meta["end_reason"] == "path_complete"
     assert run.meta["last_converged_stage"] == 167
     assert run.stages["stress_ratio"].iloc[-1] == pytest.approx(0.8132, abs=1e-4)
+
+
+def test_newton_gives_up_on_a_residual_that_cycles_not_on_slow_progress():
+    """``newton.stalled``: a residual cycling between contact statuses (no new best below
+    0.9 × the best in the window) is given up; steady progress of 10 % every 3
+    iterations — slower than any converged solve of the shipped scenes — is not."""
+    window = 15
+    cycling = [1.2e-3, 1.0e-3, 1.8e-3, 1.1e-3] * 5
+    assert newton.stalled(cycling, window)
+    assert not newton.stalled(cycling[:window], window)  # not before a whole window
+    slow = [0.9 ** (k // 3) for k in range(60)]
+    assert not any(newton.stalled(slow[:k], window) for k in range(1, 61))
+    assert not newton.stalled([1.0] * 40, 0)  # window 0: off

@@ -47,6 +47,11 @@ class NewtonSettings:
     reuse_factor: bool = True
     contraction: float = 0.1  # a back-substitution step must cut the residual by this
     deadline: float | None = None  # time.monotonic() value
+    # Given up when the best residual has not fallen by a tenth in this many iterations.
+    # Converged solves of the shipped scenes went at most 8 without (random1k, once in 548;
+    # none in fcc14, random141, fcc_block); the failing sub-steps at a peak cycle between
+    # contact statuses for all max_iterations (fcc14 μσ = −1: 58 % of its run)
+    stall_iterations: int = 15
 
 
 @dataclass
@@ -91,6 +96,13 @@ def linear_rtol(history: list, tolerance: float, linear) -> float:
     return forcing(history, tolerance)
 
 
+def stalled(history: list, window: int) -> bool:
+    """True when none of the last ``window`` residuals is below 0.9 × the best before them."""
+    if window <= 0 or len(history) <= window:
+        return False
+    return min(history[-window:]) >= 0.9 * min(history[:-window])
+
+
 def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonResult:
     z = np.array(z0, float)
     state = problem.evaluate(z)
@@ -107,6 +119,11 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
         reason = problem.stop_reason(z, state)
         if not reason and it >= settings.max_iterations:
             reason = f"no convergence in {settings.max_iterations} iterations (residual {r:.2e})"
+        if not reason and stalled(history, settings.stall_iterations):
+            reason = (
+                f"no progress in {settings.stall_iterations} iterations (residual {r:.2e}, "
+                f"best {min(history):.2e})"
+            )
         if not reason and settings.deadline is not None and time.monotonic() > settings.deadline:
             reason = "wall-clock limit"
         if reason:
