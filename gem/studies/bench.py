@@ -80,7 +80,7 @@ CASES = [
     Case("fcc172", "fcc", 172, 2, 5, 120),
     Case("random1k", "random", 1000, 2, 5, 180, dem=True),
     Case("fcc1k", "fcc", 1099, 2, 5, 180),
-    Case("random10k", "random", 10000, 2, 3, 240, dem=True),
+    Case("random10k", "random", 10000, 2, 6, 240, dem=True),
     Case("fcc10k", "fcc", 9842, 2, 3, 300),
     Case("fcc100k", "fcc", 102690, 1, 1, 420),
     Case("random100k", "random", 100000, 1, 1, 420),
@@ -102,6 +102,7 @@ class Result:
     wall_s: float = math.nan
     consolidation_s: float = math.nan
     time_per_stage_s: float = math.nan
+    median_stage_s: float = math.nan  # the first shear stage redistributes slips: an outlier
     iterations_per_stage: float = math.nan
     time_per_iteration_s: float = math.nan
     evaluate_per_iteration_s: float = math.nan
@@ -229,6 +230,7 @@ def measure_floor(scene) -> tuple[float, str]:
 
 def run_child(case: Case, engine: str, workdir: Path) -> Result:
     """Run one case on one engine (in this process) and measure it."""
+    import numpy as np
     import pandas as pd
 
     from gem.core.rundir import read_run
@@ -252,6 +254,8 @@ def run_child(case: Case, engine: str, workdir: Path) -> Result:
         res.time_per_stage_s = float(
             (wall[-1] - (wall[iso_rows - 1] if iso_rows else 0.0)) / len(sh)
         )
+        durations = np.diff(np.r_[wall[iso_rows - 1] if iso_rows else 0.0, wall[iso_rows:]])
+        res.median_stage_s = float(np.median(durations))
     if engine == "gem":
         its = sh["iterations"].to_numpy(float)
         res.iterations_per_stage = float(its.mean()) if len(its) else math.nan
@@ -399,12 +403,15 @@ def write_report(results: list[Result], out: Path, meta: dict) -> None:
         "",
         "## GEM",
         "",
-        "s/stage, it/stage, s/it: over the shear stages; evaluate / assembly / solve: s per "
-        "iteration over the whole run (meta.timing); consolidation: wall time to p0.",
+        "s/stage (mean, median), it/stage, s/it: over the shear stages (the first of them "
+        "redistributes the slips of the consolidation: the median is the steady stage); "
+        "evaluate / assembly / solve: s per iteration over the whole run (meta.timing); "
+        "consolidation: wall time to p0.",
         "",
-        "| case | N | status | stages (shear) | consolidation s | s/stage | it/stage | s/it | "
-        "evaluate | assembly | solve | floor (s) | GEM:floor per it | peak RSS MB | solver |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| case | N | status | stages (shear) | consolidation s | s/stage | median s/stage | "
+        "it/stage | s/it | evaluate | assembly | solve | floor (s) | GEM:floor per it | "
+        "peak RSS MB | solver |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         if r.engine != "gem":
@@ -413,7 +420,7 @@ def write_report(results: list[Result], out: Path, meta: dict) -> None:
         lines.append(
             f"| {r.label} | {r.n or '–'} | {r.status}{': ' + r.detail if r.detail else ''} | "
             f"{r.stages} ({r.shear_stages}) | {_fmt(r.consolidation_s)} | "
-            f"{_fmt(r.time_per_stage_s)} | "
+            f"{_fmt(r.time_per_stage_s)} | {_fmt(r.median_stage_s)} | "
             f"{_fmt(r.iterations_per_stage)} | {_fmt(r.time_per_iteration_s)} | "
             f"{_fmt(r.evaluate_per_iteration_s)} | {_fmt(r.assemble_per_iteration_s)} | "
             f"{_fmt(r.solve_per_iteration_s)} | {_fmt(r.floor_s)} | {_fmt(ratio)} | "
