@@ -73,9 +73,12 @@ def test_far_jacobian_falls_back_to_factorisation(kind):
     x = lin.solve_near(B, b, key=b"far")
     assert lin.krylov_fallbacks == 1 and lin.factorizations == 2
     assert lin.key == b"far"  # the new factor is kept, under the new key
-    np.testing.assert_allclose(B @ x, b, atol=1e-10 * np.abs(b).max())
+    # a double-precision factor solves to round-off; a single-precision one's answers are
+    # refined to KRYLOV_RTOL, the relative residual every refined answer is held to
+    rel = KRYLOV_RTOL if lin.single else 1e-12
+    assert np.linalg.norm(B @ x - b) <= rel * np.linalg.norm(b)
     # the kept factor is now B's: a back-substitution solves B
-    np.testing.assert_allclose(B @ lin.solve_again(b), b, atol=1e-10 * np.abs(b).max())
+    assert np.linalg.norm(B @ lin.solve_again(b) - b) <= rel * np.linalg.norm(b)
 
 
 @pytest.mark.skipif(not pardiso_available(), reason="pypardiso not installed")
@@ -84,10 +87,11 @@ def test_pardiso_analyses_a_pattern_once():
     lin = LinearSolver("pardiso")
     lin.solve(A, b)
     x = lin.solve(perturbed(A, [7]), b)  # same pattern, new values: phase 22 only
-    np.testing.assert_allclose(perturbed(A, [7]) @ x, b, atol=1e-10 * np.abs(b).max())
+    rel = KRYLOV_RTOL if lin.single else 1e-12  # (refined single-precision answers)
+    assert np.linalg.norm(perturbed(A, [7]) @ x - b) <= rel * np.linalg.norm(b)
     assert lin._pardiso.analyses == 1
     C, c = stiffness(seed=1)  # another pattern
-    np.testing.assert_allclose(C @ lin.solve(C, c), c, atol=1e-10 * np.abs(c).max())
+    assert np.linalg.norm(C @ lin.solve(C, c) - c) <= rel * np.linalg.norm(c)
     assert lin._pardiso.analyses == 2
 
 

@@ -32,6 +32,7 @@ is judged on the unshifted residual.
 from __future__ import annotations
 
 import functools
+import os
 import time
 
 import numpy as np
@@ -78,6 +79,11 @@ def _mkl_pardiso():
 
     if importlib.util.find_spec("pypardiso") is None:
         return None
+    # MKL's conditional numerical reproducibility for this machine's code path: a threaded
+    # PARDISO factorisation otherwise sums in a different order from run to run (random1k:
+    # stresses apart by 2e-15 between two runs), at no measured cost (random10k's numerical
+    # factorisation 0.70–0.95 s with it, 0.70–0.77 s without; COMPATIBLE: 1.1–1.6 s)
+    os.environ.setdefault("MKL_CBWR", "AUTO")
     given = os.environ.get("PYPARDISO_MKL_RT")
     candidates = [given] if given else sorted(glob.glob(f"{sys.prefix}/lib/libmkl_rt.so*"))
     for path in candidates:
@@ -192,6 +198,7 @@ class Pardiso:
         ip[12] = 0  # no weighted matching
         ip[17] = -1  # report nnz(LU)
         ip[27] = 1 if single else 0  # precision of the factor and of the solves
+        ip[33] = os.cpu_count() or 1  # threads of the reproducible mode (see _mkl_pardiso)
         self.n = 0
         self._ia = self._ja = None
         self._pattern = None  # (indptr, indices) analysed
