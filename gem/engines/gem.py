@@ -124,8 +124,7 @@ def end_of_path(scene, targets, last_ok: int) -> tuple[str, str]:
 
 def simulate(scene, *, progress: bool | None = None):
     """Run the scene; returns (stages DataFrame, contacts DataFrame, meta dict)."""
-    from gem.core.packing import contact_pairs
-    from gem.solver.path import closing_strain, initial_equilibrium, make_workspace
+    from gem.solver.path import make_workspace
 
     # the clock includes reading and validating the packing, as a DEM engine's includes its
     # start-up and reading its input
@@ -142,24 +141,20 @@ def simulate(scene, *, progress: bool | None = None):
 
         bar = tqdm(total=len(targets), desc=f"gem {scene.name}", unit="stage", leave=False)
     total_iterations = 0
-    touching, _ = contact_pairs(packing.pos, packing.radius, scene.data["gem"]["touch_tol"])
     model = solver_model(scene, packing)
     settings = solver_settings(scene)
-    closing = None  # the strain that closes a packing with no contact (gem.solver.path)
-    if len(touching) == 0:
-        closing = closing_strain(model, initial_equilibrium(model, settings).pairs)
     frozen = np.zeros(packing.n, bool)
     frozen[packing.rattlers] = True
     ws = make_workspace(model, settings, frozen)
     detached_spans: list[dict] = []  # runs of stages with the same detached spheres
     for out, model in scene_path(scene, packing, targets, ws):
         total_iterations += out.iterations
-        if not out.converged and not rows and closing is not None:
+        if not out.converged and not rows and ws.closing_strain is not None:
             end_reason = "no_equilibrium"
             end_detail = (
                 "no contact in the initial packing (no pair within gem.touch_tol of touching):"
-                f" its gaps closed by an isotropic strain of {closing:.6g}, stage 1 has no "
-                f"equilibrium: {out.reason}"
+                f" its gaps closed by an isotropic strain of {ws.closing_strain:.6g}, stage 1 "
+                f"has no equilibrium: {out.reason}"
             )
             break
         if not out.converged:
@@ -271,7 +266,7 @@ def simulate(scene, *, progress: bool | None = None):
             "regularised_linear_solves": ws.linear.regularised,
             # a packing with no contact: the isotropic strain of every sphere that closed its
             # first gap before stage 1 (included in the strains recorded; null: none needed)
-            "closing_strain": closing,
+            "closing_strain": ws.closing_strain,
         },
         timing={
             "evaluate_s": ws.timing.evaluate_s,

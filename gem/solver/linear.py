@@ -74,7 +74,6 @@ def _mkl_pardiso():
     import ctypes
     import glob
     import importlib.util
-    import os
     import sys
 
     if importlib.util.find_spec("pypardiso") is None:

@@ -27,6 +27,7 @@ from gem.solver.stage import (
     carry_history,
     solve_stage,
     stress_strain_tangent,
+    touching_pairs,
 )
 
 
@@ -43,10 +44,12 @@ def initial_equilibrium(model: Model, settings: Settings) -> Equilibrium:
     )
 
 
-def closing_strain(model: Model, pairs: np.ndarray) -> float | None:
-    """The isotropic strain ε (compression > 0) of the whole packing, u = −ε X, at which its
-    first candidate pair touches: |L|(1 − ε) = r_a + r_b, in either geometry (the
-    linearised overlap r_a + r_b − |L| + ε|L| vanishes at the same ε). None: no pair.
+def closing_strain(model: Model, pairs: np.ndarray, touch_tol: float) -> float | None:
+    """For a packing none of whose candidate pairs touches (gap > touch_tol·(r_a + r_b)):
+    the isotropic strain ε (compression > 0) of the whole packing, u = −ε X, at which its
+    first pair touches, |L|(1 − ε) = r_a + r_b, in either geometry (the linearised overlap
+    r_a + r_b − |L| + ε|L| vanishes at the same ε). None when a pair touches already, or
+    there is none.
 
     Why affine for every sphere: with no contact, the motion of the internal spheres is
     undetermined (zero energy); the affine one is the one a homogeneous compaction gives
@@ -54,8 +57,12 @@ def closing_strain(model: Model, pairs: np.ndarray) -> float | None:
     if len(pairs) == 0:
         return None
     a, b = pairs[:, 0], pairs[:, 1]
-    dist = np.linalg.norm(model.ref_pos[b] - model.ref_pos[a], axis=1)
-    return float(np.min(1.0 - (model.radius[a] + model.radius[b]) / dist))
+    ratio = (model.radius[a] + model.radius[b]) / np.linalg.norm(
+        model.ref_pos[b] - model.ref_pos[a], axis=1
+    )
+    if np.any(1.0 / ratio - 1.0 <= touch_tol):
+        return None
+    return float(np.min(1.0 - ratio))
 
 
 def closed_equilibrium(model: Model, eq: Equilibrium, strain: float) -> Equilibrium:
@@ -63,13 +70,6 @@ def closed_equilibrium(model: Model, eq: Equilibrium, strain: float) -> Equilibr
     with the boundary: still stress-free, the first pair just touching."""
     u = -strain * model.ref_pos
     return replace(eq, pos=model.ref_pos + u, u=u, strain=np.full(3, strain))
-
-
-def packing_gaps(model: Model, pairs: np.ndarray) -> np.ndarray:
-    """Gap of each pair in the reference packing relative to r_a + r_b (< 0: overlap)."""
-    a, b = pairs[:, 0], pairs[:, 1]
-    rsum = model.radius[a] + model.radius[b]
-    return np.linalg.norm(model.ref_pos[b] - model.ref_pos[a], axis=1) / rsum - 1.0
 
 
 def make_workspace(model: Model, settings: Settings, frozen: np.ndarray) -> Workspace:
@@ -302,15 +302,15 @@ def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
     equilibrium; if it has none, the sphere stays out and its contacts carry nothing (it
     overlaps its neighbours: reported, as the detached spheres are)."""
     eq = initial_equilibrium(model, settings)
-    gaps = packing_gaps(model, eq.pairs)
-    if len(gaps) and gaps.min() > model.law.touch_tol:
+    touch_tol = model.law.touch_tol
+    ws.closing_strain = closing_strain(model, eq.pairs, touch_tol)
+    if ws.closing_strain is not None:
         # nothing touches, so nothing could carry the first target: close the gaps first,
         # as a DEM servo compacts a loose packing until it carries load (no stage recorded);
         # the spheres that touch there are no longer rattlers
-        eq = closed_equilibrium(model, eq, closing_strain(model, eq.pairs))
-        touching = eq.pairs[(gaps + 1.0) * (1.0 - eq.strain[0]) - 1.0 <= model.law.touch_tol]
+        eq = closed_equilibrium(model, eq, ws.closing_strain)
         detached = detached.copy()
-        detached[touching.ravel()] = False
+        detached[touching_pairs(eq.pos, model.radius, touch_tol).ravel()] = False
     start = StageTarget(0, "start", np.zeros(3), np.zeros(3, bool), np.zeros(3))
     internal = ~model.boundary
     refused = np.full(model.n, -1)  # loaded-contact count at a refused rejoin

@@ -98,6 +98,8 @@ class Workspace:
         self._candidates: np.ndarray | None = None
         self._u_built: np.ndarray | None = None
         self.candidate_builds = 0
+        # a packing with no contact: the strain that closed its first gap (gem.solver.path)
+        self.closing_strain: float | None = None
 
     def candidates(self, model: Model, settings: Settings, eq: Equilibrium) -> np.ndarray:
         """The candidate list, rebuilt only when a sphere has moved far enough since the last
