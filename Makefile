@@ -37,7 +37,7 @@ packings: setup
 	$(GEMWB) pack random141 --seed 1 -o reference_runs/packings/random141.csv
 	$(GEMWB) pack fcc_block --cells 3 -o reference_runs/packings/fcc_block.csv
 	$(GEMWB) pack random --n 1000 --seed 1 -o reference_runs/packings/random1k.csv
-	$(GEMWB) pack random --n 10000 --seed 1 -o reference_runs/packings/random10k.csv  # ~4 min
+	$(GEMWB) pack random --n 10000 --seed 1 -o reference_runs/packings/random10k.csv  # ~1.5 min
 
 verify: setup
 	$(PY) -m gem.studies.verify --profile $(PROFILE)

@@ -59,6 +59,15 @@ from gem.core.packing import (  # noqa: F401
     find_rattlers,
     neighbour_lists,
 )
+from gem.packings.dem_kernels import (
+    carry_springs,
+    gather,
+    incidence,
+    integrate,
+    near_pairs,
+    pair_forces,
+    wall_overlaps,
+)
 from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
 
 # --- generation constants (why these values: see comments) ----------------------------
@@ -74,6 +83,7 @@ _DEADBAND = 0.3  # |ln(p/p_target)| within which the servo rests
 _UNBALANCED_TOL = 1e-4  # mean |net force| / mean contact force for "static"
 _SKIN = 0.05  # Verlet skin, in units of the mean radius
 _MAX_STEPS = 60000  # hard cap per phase (never a hang)
+_PROGRESS_STEPS = 2000  # jamming steps between progress messages
 _OVERLAP_FLOOR = 0.1  # least contact overlap, as a fraction of the mean target overlap
 _SPLIT_BUFFER = 3  # cage the n_internal+3 nearest: the final split cannot pick a loose one
 _TOUCH_TOL = 1e-9  # gap/(ri+rj) below which a pair touches (a fitted sphere's contacts)
@@ -150,54 +160,68 @@ class _Dem:
     """Minimal frictional soft-sphere DEM in a cube with servo-controlled size.
 
     Units: kn = 1, unit masses (mass scaling: a static state does not depend on the
-    masses, equal ones allow the largest stable step). Arrays are stored as (3, n) /
-    (3, m) so that every vector operation works on contiguous rows: with ~500 pairs the
-    cost is the number of numpy calls, not the arithmetic.
+    masses, equal ones allow the largest stable step). The work per step is in compiled
+    kernels (gem.packings.dem_kernels), over rows (n, 3) / (m, 3) kept in a spatial order
+    (``order``: the spheres sorted by cell of a grid of 2 r_max), so that neighbours are
+    near in memory: at 10⁵ spheres the step was bound by cache misses, 2.5 times slower
+    in drawn order. The arithmetic is the drawn order's: a pair is oriented from its
+    smaller drawn id, each sphere sums its pair forces as numpy.bincount over the pair
+    list in drawn-id order did, and every sum over all spheres or pairs (wall force,
+    static test) runs over arrays in drawn order. ``positions()`` and ``radii()`` are in
+    drawn order.
     """
 
-    def __init__(self, pos, radius, half, mu):
-        self.x = np.ascontiguousarray(pos.T)
+    def __init__(self, pos, radius, half, mu, spatial=True):
+        pos = np.asarray(pos, float)
         self.n = len(radius)
+        cell = np.floor((pos - pos.min(axis=0)) / (2.0 * np.max(radius))).astype(np.int64)
+        self.order = (
+            np.lexsort((np.arange(self.n), cell[:, 2], cell[:, 1], cell[:, 0]))
+            if spatial
+            else np.arange(self.n)
+        )
+        self.rank = np.argsort(self.order)  # drawn id -> row
+        self.x = pos[self.order]
         self.h = half
         self.mu = mu
         self.kt = _KT_OVER_KN
         self.v = np.zeros_like(self.x)
         self.w = np.zeros_like(self.x)
         self.keys = np.zeros(0, np.int64)
-        self.ft = np.zeros((3, 0))
+        self.ft = np.zeros((0, 3))
         self.steps = 0
         self.set_radius(radius)
 
+    def positions(self):
+        return self.x[self.rank]
+
+    def radii(self):
+        return self.r[self.rank]
+
     def set_radius(self, radius):
-        self.r = np.array(radius, float)
-        self.inv_inertia = 1.0 / (0.4 * self.r**2)  # solid sphere, unit mass
-        self.skin = _SKIN * self.r.mean()
+        radius = np.asarray(radius, float)
+        self.skin = _SKIN * radius.mean()  # the mean over drawn order, as it always was
+        self.r = radius[self.order]
+        self.inv_inertia_dt = 1.0 / (0.4 * self.r**2) * _DT  # solid sphere, unit mass
         self._rebuild()
 
     def _rebuild(self):
         """Verlet list of pairs closer than ri+rj+skin; carries the tangential springs over."""
-        x = self.x.T
-        pairs = cKDTree(x).query_pairs(2 * self.r.max() + self.skin, output_type="ndarray")
-        pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
-        gap = (
-            np.linalg.norm(x[pairs[:, 1]] - x[pairs[:, 0]], axis=1)
-            - self.r[pairs[:, 0]]
-            - self.r[pairs[:, 1]]
-        )
-        pairs = pairs[gap < self.skin]
-        keys = pairs[:, 0].astype(np.int64) * self.n + pairs[:, 1]
-        ft = np.zeros((3, len(pairs)))
-        if len(self.keys) and len(keys):
-            k = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
-            hit = self.keys[k] == keys
-            ft[:, hit] = self.ft[:, k[hit]]
-        self.I, self.J, self.keys, self.ft = pairs[:, 0], pairs[:, 1], keys, ft
-        # F_i = +f_c on the first sphere of pair c, -f_c on the second, for the three
-        # components at once: one bincount over the flattened (3, n) result
-        both = np.concatenate([self.I, self.J])
-        self.scatter = np.concatenate([a * self.n + both for a in range(3)])
+        pairs = near_pairs(self.x, self.r, self.order, 2 * self.r.max() + self.skin, self.skin)
+        keys = pairs[:, 0] * self.n + pairs[:, 1]  # rows, ascending: the springs' identity
+        ft = carry_springs(self.keys, self.ft, keys)
+        swap = self.order[pairs[:, 0]] > self.order[pairs[:, 1]]
+        self.I = np.where(swap, pairs[:, 1], pairs[:, 0])  # the smaller drawn id first
+        self.J = np.where(swap, pairs[:, 0], pairs[:, 1])
+        self.keys, self.ft = keys, ft
+        # F_i = +f_c on the first sphere of pair c, -f_c on the second, summed in the
+        # order numpy.bincount over the pair list in drawn-id order summed them
+        self.start, self.entry = incidence(self.I, self.J, self.order)
         self.rI, self.rJ = self.r[self.I], self.r[self.J]
         self.rsum = self.rI + self.rJ
+        m = len(pairs)
+        self.f, self.t, self.fn = np.empty((m, 3)), np.empty((m, 3)), np.empty(m)
+        self.drawn_pair_order = None  # for the static test, computed when needed
         self.x_ref = self.x.copy()
         self.h_ref = self.h
 
@@ -215,46 +239,41 @@ class _Dem:
         return 2.0 * u + abs(1.0 - s) * (2.0 * self.r.max() + self.skin) >= self.skin
 
     def forces(self):
-        """Net forces and torques (3, n), contact data and wall pressure; advances the
-        tangential springs by one step of relative motion."""
-        x, I, J = self.x, self.I, self.J
-        dx = x.take(J, axis=1) - x.take(I, axis=1)
-        dist = np.sqrt((dx * dx).sum(axis=0))
-        ov = self.rsum - dist
-        c = ov > 0
-        nrm = dx / dist  # unit normal from I to J
-        fn = np.where(c, ov, 0.0)  # kn = 1
-        # relative velocity of J's contact point with respect to I's:
-        #   vj - vi - (ri wi + rj wj) × n
-        wr = self.w.take(I, axis=1) * self.rI + self.w.take(J, axis=1) * self.rJ
-        vrel = self.v.take(J, axis=1) - self.v.take(I, axis=1) - _cross(wr, nrm)
-        # ft is the tangential force on I (I is dragged along by J's relative motion);
-        # projecting the old one onto the new tangent plane follows the rotating contact
-        # (the |ft| lost per step is second order in the rotation: irrelevant here)
-        ft = self.ft + (self.kt * _DT) * vrel
-        ft -= (ft * nrm).sum(axis=0) * nrm
-        cap = self.mu * fn
-        mag = np.sqrt((ft * ft).sum(axis=0))
-        ft *= np.where(mag > cap, cap / np.where(mag > 0, mag, 1.0), 1.0)  # Coulomb (0 if open)
-        self.ft = ft
-        f = ft - fn * nrm  # force on I
-        F = np.bincount(self.scatter, np.concatenate([f, -f], axis=1).ravel(), 3 * self.n).reshape(
-            3, -1
-        )
-        t = _cross(nrm, ft)  # torque (ri n) × ft on I and (-rj n) × (-ft) on J
-        T = np.bincount(
-            self.scatter, np.concatenate([t * self.rI, t * self.rJ], axis=1).ravel(), 3 * self.n
-        ).reshape(3, -1)
-        # frictionless walls at ±h on every axis
-        r = self.r
-        lo = np.maximum(r - (x + self.h), 0.0)
-        hi = np.maximum(r - (self.h - x), 0.0)
-        F += lo - hi
-        wall_force = lo.sum() + hi.sum()
-        p_wall = wall_force / (24.0 * self.h * self.h)  # 6 walls of area (2h)^2
-        return F, T, fn, c, p_wall, wall_force
+        """Net forces and torques (n, 3), the pairs' normal forces and the wall force;
+        advances the tangential springs by one step of relative motion."""
+        x = self.x
+        pair_forces(
+            x, self.v, self.w, self.I, self.J, self.rI, self.rJ, self.rsum, self.ft,
+            self.kt * _DT, self.mu, self.f, self.t, self.fn,
+        )  # fmt: skip
+        F, T = np.empty_like(x), np.empty_like(x)
+        gather(self.start, self.entry, self.f, self.t, self.rI, self.rJ, F, T)
+        # frictionless walls at ±h on every axis; the total summed over (3, n) in drawn
+        # order, as the numpy DEM did
+        lo, hi = wall_overlaps(x, self.r, self.h, self.order, F)
+        return F, T, lo.sum() + hi.sum()
 
-    def run(self, p_target, strain_scale, tol, max_steps=_MAX_STEPS, min_steps=200, servo=True):
+    def static_measure(self, F, wall_force):
+        """Mean |net force| / mean contact force (walls included), and the number of
+        contacts: over drawn order, as the numpy DEM summed them."""
+        if self.drawn_pair_order is None:
+            self.drawn_pair_order = np.lexsort((self.order[self.J], self.order[self.I]))
+        fn = self.fn[self.drawn_pair_order]
+        nc = int(np.count_nonzero(fn > 0))
+        mean_f = (fn.sum() + wall_force) / max(nc, 1)
+        Fd = F[self.rank]
+        return (np.sqrt((Fd * Fd).sum(axis=1)).mean() / mean_f if mean_f > 0 else math.inf), nc
+
+    def run(
+        self,
+        p_target,
+        strain_scale,
+        tol,
+        max_steps=_MAX_STEPS,
+        min_steps=200,
+        servo=True,
+        progress=None,
+    ):
         """Servo the cell to wall pressure ``p_target`` and relax until static.
 
         Per step the cell strain is gain * overlap scale * ln(p_target/p), capped: the
@@ -264,25 +283,27 @@ class _Dem:
         dead band stops the servo near the target so the assembly can settle; with
         ``servo=False`` the cell is held. Static: mean |net force| < tol * mean contact
         force (checked every 50 steps). Returns True if reached within max_steps.
+        ``progress``: callable taking a message, called every ``_PROGRESS_STEPS`` steps.
         """
+        unbal = math.inf
         for k in range(max_steps):
             if self._list_stale():
                 self._rebuild()
-            F, T, fn, c, p, wall_force = self.forces()
+            F, T, wall_force = self.forces()
+            p = wall_force / (24.0 * self.h * self.h)  # 6 walls of area (2h)^2
             if k % 50 == 0 and k >= min_steps:
-                nc = int(c.sum())
-                mean_f = (fn.sum() + wall_force) / max(nc, 1)
-                unbal = np.sqrt((F * F).sum(axis=0)).mean() / mean_f if mean_f > 0 else math.inf
+                unbal, _ = self.static_measure(F, wall_force)
                 if unbal < tol and (
                     not servo or abs(math.log(max(p, 1e-300) / p_target)) < 2 * _DEADBAND
                 ):
                     return True
+            if progress and k % _PROGRESS_STEPS == 0 and k:
+                progress(
+                    f"  jamming step {k}: wall pressure {p / p_target:.3g} x target, "
+                    f"unbalanced force {unbal:.2g} (static below {tol:g})"
+                )
             # Cundall local damping: oppose each velocity component with a share of |F|
-            F -= _DAMPING * np.abs(F) * np.sign(self.v)
-            T -= _DAMPING * np.abs(T) * np.sign(self.w)
-            self.v += F * _DT
-            self.w += T * (self.inv_inertia * _DT)
-            self.x += self.v * _DT
+            integrate(F, T, self.v, self.w, self.x, self.inv_inertia_dt, _DT, _DAMPING)
             self.steps += 1
             if not servo:
                 continue
@@ -299,15 +320,6 @@ class _Dem:
                 self.x *= 1.0 - d_eps
                 self.h *= 1.0 - d_eps
         return False
-
-
-def _cross(a, b):
-    """Row-wise cross product of (3, m) arrays (np.cross's fixed cost matters here)."""
-    out = np.empty_like(a)
-    out[0] = a[1] * b[2] - a[2] * b[1]
-    out[1] = a[2] * b[0] - a[0] * b[2]
-    out[2] = a[0] * b[1] - a[1] * b[0]
-    return out
 
 
 def _min_norm_in_hull(g):
@@ -616,8 +628,8 @@ def generate(
     # moved to the point of its cage with the most room and resized to fill it (touching
     # >= 4 neighbours, overlapping none, carrying no force). This is the one change to
     # the drawn sizes; it is local, leaves the jammed network as it is, and is reported.
-    x = dem.x.T.copy()
-    radius = dem.r.copy()
+    x = dem.positions()
+    radius = dem.radii()
     drawn = radius.copy()
     r_cap, r_low = 0.5 * d_max, 0.5 * d_min
     for _ in range(4):  # the split can shift by a sphere as centres move: re-check
@@ -790,12 +802,13 @@ def generate_large(
 
     dbar = 2.0 * radius.mean()
     dem = _Dem(pos, radius, half, generation_friction)
-    converged = dem.run(p_gen := _GEN_STRAIN / dbar, _GEN_STRAIN, _UNBALANCED_TOL)
+    p_gen = _GEN_STRAIN / dbar
+    converged = dem.run(p_gen, _GEN_STRAIN, _UNBALANCED_TOL, progress=progress)
     times["dem_s"] = time.perf_counter() - t0 - times["rsa_s"]
     say(f"jamming DEM: {dem.steps} steps in {times['dem_s']:.1f} s (converged {converged})")
 
-    x = dem.x.T.copy()
-    radius = dem.r.copy()
+    x = dem.positions()
+    radius = dem.radii()
     drawn = radius.copy()
     boundary = shell_by_box(x, radius, _WALL_LAYER * d_min)
     keep = np.ones(n, bool)
