@@ -382,7 +382,11 @@ def _fit_in_cage(x, radius, i, k=24, max_iter=200):
     """
     others = np.flatnonzero(np.arange(len(radius)) != i)
     gaps = np.linalg.norm(x[others] - x[i], axis=1) - radius[others]
-    nb = others[np.argsort(gaps, kind="stable")[:k]]
+    if len(gaps) > 4 * k:  # the k smallest in stable order without sorting them all
+        near = np.flatnonzero(gaps <= np.partition(gaps, k - 1)[k - 1])
+        nb = others[near[np.argsort(gaps[near], kind="stable")[:k]]]
+    else:
+        nb = others[np.argsort(gaps, kind="stable")[:k]]
     xn, rn = x[nb], radius[nb]
     p = x[i].copy()
     tol = 1e-12 * radius.mean()
@@ -833,11 +837,14 @@ def generate_large(
         if rnd == _CAGE_ROUNDS:
             boundary[rat] = pinned[rat] = True
             break
+        x_sub, r_sub = x[sub], radius[sub]  # kept in step with x and radius below
         for i in rat:  # a few per cent of the spheres; each fit is local (k nearest)
-            p, t = _fit_in_cage(x[sub], radius[sub], int(np.searchsorted(sub, i)))
+            row = int(np.searchsorted(sub, i))
+            p, t = _fit_in_cage(x_sub, r_sub, row)
             lo = max(radius[i] - 2.0 * _GEN_STRAIN * dbar, r_low)
             if lo <= t <= r_cap and t != radius[i]:
                 x[i], radius[i] = p, t
+                x_sub[row], r_sub[row] = p, t
             else:
                 keep[i] = False  # not repairable within the size range: take it out
     times["rattlers_s"] = time.perf_counter() - t1

@@ -6,9 +6,10 @@ engines, on a few stages of each size. Benchmarks, never tests.
 Sizes (N ≈ 10², 10³, 10⁴, 10⁵), two families:
 
 - ``random``: random141, random1k, random10k (committed scenes and packings), random100k
-  (random10k's scene on a packing generated on demand by ``gemwb pack random --n 100000``
-  into ``reports/bench/cache/``; only with ``--generate``: about an hour on this machine,
-  RSA 38 s then ~3e4 jamming-DEM steps of 110 ms);
+  (random10k's scene on a packing that the first bench generates with ``gemwb pack random
+  --n 100000 --seed 1`` into ``reports/bench/cache/``, before the budget's clock starts,
+  and later benches reuse (tens of minutes: see docs/decisions.md §11); ``--no-generate``
+  skips the case instead);
 - ``fcc``: FCC blocks of n = 3, 6, 13, 29 cells (172, 1099, 9842, 102 690 spheres;
   :func:`gem.packings.lattice.fcc_block`, fcc14's contact law, small-displacement
   geometry). Their answer is exact: the affine field, so before slip the lateral-to-axial
@@ -128,22 +129,30 @@ def _cache() -> Path:
 
 
 def random100k_packing(generate: bool, say) -> Path | None:
-    """The on-demand 10⁵ packing (cached; generated only when asked: it takes long)."""
+    """The on-demand 10⁵ packing, cached in reports/bench/cache/ (with its generation time
+    and the generator's summary line in random100k.json); None if it is not cached and
+    ``generate`` is false, or if the generator failed (its output is then shown)."""
     path = _cache() / "random100k.csv"
     if path.is_file():
         return path
     if not generate:
         return None
     path.parent.mkdir(parents=True, exist_ok=True)
-    say("generating random100k (gemwb pack random --n 100000 --seed 1) ...")
+    say("generating random100k (gemwb pack random --n 100000 --seed 1; minutes) ...")
+    partial = path.with_suffix(".partial.csv")
     t0 = time.perf_counter()
-    subprocess.run(
-        [sys.executable, "-m", "gem", "pack", "random", "--n", "100000", "-o", str(path)],
-        check=True,
-    )
-    (path.with_suffix(".json")).write_text(
-        json.dumps({"generation_s": time.perf_counter() - t0}) + "\n"
-    )
+    cmd = ["pack", "random", "--n", "100000", "--seed", "1", "-o", str(partial)]
+    done = subprocess.run([sys.executable, "-m", "gem", *cmd], capture_output=True, text=True)
+    if done.returncode != 0 or not partial.is_file():
+        print(f"bench: random100k generation failed:\n{done.stdout}{done.stderr}", file=sys.stderr)
+        partial.unlink(missing_ok=True)
+        return None
+    summary = done.stdout.strip().splitlines()
+    command = "gemwb " + " ".join(cmd[:-1] + ["reports/bench/cache/random100k.csv"])
+    info = {"generation_s": round(time.perf_counter() - t0, 1), "command": command}
+    info["summary"] = summary
+    (path.with_suffix(".json")).write_text(json.dumps(info, indent=1) + "\n")
+    partial.replace(path)
     return path
 
 
@@ -380,6 +389,17 @@ def _null_for_nan(value):
     return value
 
 
+def _generation_lines(info) -> list[str]:
+    """The random100k packing's provenance: when the cache was made, and how long it took."""
+    if not info:
+        return []
+    return [
+        f"random100k's packing (cached): `{info.get('command', '')}`, generated in "
+        f"{info.get('generation_s', math.nan):.0f} s — {' '.join(info.get('summary', [])[:1])}",
+        "",
+    ]
+
+
 def write_report(results: list[Result], out: Path, meta: dict) -> None:
     import pandas as pd
 
@@ -401,6 +421,7 @@ def write_report(results: list[Result], out: Path, meta: dict) -> None:
         f"{meta['budget_s']:.0f} s, memory limit {meta['mem_gb']:g} GB per case. Timings are "
         "wall-clock and noisy when the machine is shared: compare ratios within this run.",
         "",
+        *_generation_lines(meta.get("random100k_generation")),
         "## GEM",
         "",
         "s/stage (mean, median), it/stage, s/it: over the shear stages (the first of them "
@@ -514,9 +535,10 @@ def main(argv=None) -> int:
     ap.add_argument("--budget-s", type=float, default=840.0, help="whole bench (default 14 min)")
     ap.add_argument("--mem-gb", type=float, default=16.0, help="address-space limit per case")
     ap.add_argument(
-        "--generate",
-        action="store_true",
-        help="generate the random100k packing if not cached (slow)",
+        "--no-generate",
+        dest="generate",
+        action="store_false",
+        help="skip random100k when its packing is not cached (generating it takes minutes)",
     )
     args = ap.parse_args(argv)
     cases = {c.label: c for c in CASES}
@@ -532,6 +554,10 @@ def main(argv=None) -> int:
     engines = [e for e in args.engines.split(",") if e]
     from gem.engines import adapter
 
+    if args.generate and any(c.label == "random100k" for c in chosen):
+        # before the budget's clock starts: input preparation, not a measurement
+        random100k_packing(True, say)
+    generation = _cache() / "random100k.json"
     t_start = time.monotonic()
     meta = {
         "start": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
@@ -539,6 +565,9 @@ def main(argv=None) -> int:
         "load_start": " ".join(f"{v:.1f}" for v in os.getloadavg()),
         "budget_s": args.budget_s,
         "mem_gb": args.mem_gb,
+        "random100k_generation": (
+            json.loads(generation.read_text()) if generation.is_file() else None
+        ),
     }
     results = []
     with tempfile.TemporaryDirectory(prefix="gem-bench-") as tmp:
@@ -565,8 +594,8 @@ def main(argv=None) -> int:
                         case.family,
                         engine,
                         "skipped",
-                        "packing not generated: run with --generate (gemwb pack random "
-                        "--n 100000; long, see reports/bench/cache)",
+                        "packing not generated (--no-generate; gemwb pack random "
+                        "--n 100000 makes it, cached in reports/bench/cache)",
                     )
                 )
                 continue
