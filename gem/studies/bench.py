@@ -6,10 +6,10 @@ engines, on a few stages of each size. Benchmarks, never tests.
 Sizes (N ≈ 10², 10³, 10⁴, 10⁵), two families:
 
 - ``random``: random141, random1k, random10k (committed scenes and packings), random100k
-  (random10k's scene on a packing that the first bench generates with ``gemwb pack random
+  (random10k's scene on a packing that ``--generate`` makes with ``gemwb pack random
   --n 100000 --seed 1`` into ``reports/bench/cache/``, before the budget's clock starts,
-  and later benches reuse (tens of minutes: see docs/decisions.md §11); ``--no-generate``
-  skips the case instead);
+  and later benches reuse: about an hour on this machine, most of it the deflation, see
+  docs/decisions.md §11; without it and without a cached packing the case is skipped);
 - ``fcc``: FCC blocks of n = 3, 6, 13, 29 cells (172, 1099, 9842, 102 690 spheres;
   :func:`gem.packings.lattice.fcc_block`, fcc14's contact law, small-displacement
   geometry). Their answer is exact: the affine field, so before slip the lateral-to-axial
@@ -535,10 +535,9 @@ def main(argv=None) -> int:
     ap.add_argument("--budget-s", type=float, default=840.0, help="whole bench (default 14 min)")
     ap.add_argument("--mem-gb", type=float, default=16.0, help="address-space limit per case")
     ap.add_argument(
-        "--no-generate",
-        dest="generate",
-        action="store_false",
-        help="skip random100k when its packing is not cached (generating it takes minutes)",
+        "--generate",
+        action="store_true",
+        help="generate random100k's packing first if it is not cached (about an hour)",
     )
     args = ap.parse_args(argv)
     cases = {c.label: c for c in CASES}
@@ -594,8 +593,8 @@ def main(argv=None) -> int:
                         case.family,
                         engine,
                         "skipped",
-                        "packing not generated (--no-generate; gemwb pack random "
-                        "--n 100000 makes it, cached in reports/bench/cache)",
+                        "packing not generated: run with --generate (gemwb pack random "
+                        "--n 100000, about an hour; cached in reports/bench/cache)",
                     )
                 )
                 continue
