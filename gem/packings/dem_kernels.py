@@ -3,8 +3,9 @@
 The whole-array numpy step cost 6.7 ms at 10⁴ spheres, three quarters of it in some forty
 array calls over the Verlet pairs and a k-d tree rebuild of the Verlet list, so 10⁵
 spheres took over an hour to jam. Here the pair loop, the scatter to the spheres, the
-integration and the Verlet list (a cell list) are one compiled pass each, over arrays of
-rows (n, 3), so that a sphere's three components share a cache line. Every operation
+integration, the walls and the Verlet list (a cell list) are one compiled pass each, over
+rows (n, 3) that ``_Dem`` keeps in a spatial order (neighbours near in memory: the step
+was bound by cache misses at 10⁵ spheres). Every operation
 rounds as the numpy code did, in the same order, so the packings are bit for bit those
 the numpy DEM made (tests/test_random_large.py regenerates the committed random1k):
 
@@ -70,8 +71,8 @@ def _sort_by(entry, lo, hi, ident, other, offset):
 @njit(cache=True)
 def pair_forces(x, v, w, first, second, r_first, r_second, rsum, ft, kt_dt, mu, f, t, fn):
     """Per Verlet pair k: normal force ``fn[k]`` (kn = 1; 0 if open), tangential spring
-    ``ft[:, k]`` advanced by one step of relative motion and capped by Coulomb (in place),
-    force on the first sphere ``f[:, k]`` and the torque arm product ``t[:, k] = n × ft``.
+    ``ft[k]`` advanced by one step of relative motion and capped by Coulomb (in place),
+    force on the first sphere ``f[k]`` and the torque arm product ``t[k] = n × ft``.
     Arrays are (m, 3) / (n, 3) as in ``_Dem``."""
     for k in range(first.shape[0]):
         i, j = first[k], second[k]

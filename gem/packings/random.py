@@ -253,16 +253,15 @@ class _Dem:
         lo, hi = wall_overlaps(x, self.r, self.h, self.order, F)
         return F, T, lo.sum() + hi.sum()
 
-    def static_measure(self, F, wall_force):
-        """Mean |net force| / mean contact force (walls included), and the number of
-        contacts: over drawn order, as the numpy DEM summed them."""
+    def unbalanced(self, F, wall_force):
+        """Mean |net force| / mean contact force (walls included), summed over drawn order
+        as the numpy DEM summed them."""
         if self.drawn_pair_order is None:
             self.drawn_pair_order = np.lexsort((self.order[self.J], self.order[self.I]))
         fn = self.fn[self.drawn_pair_order]
-        nc = int(np.count_nonzero(fn > 0))
-        mean_f = (fn.sum() + wall_force) / max(nc, 1)
+        mean_f = (fn.sum() + wall_force) / max(int(np.count_nonzero(fn > 0)), 1)
         Fd = F[self.rank]
-        return (np.sqrt((Fd * Fd).sum(axis=1)).mean() / mean_f if mean_f > 0 else math.inf), nc
+        return np.sqrt((Fd * Fd).sum(axis=1)).mean() / mean_f if mean_f > 0 else math.inf
 
     def run(
         self,
@@ -292,7 +291,7 @@ class _Dem:
             F, T, wall_force = self.forces()
             p = wall_force / (24.0 * self.h * self.h)  # 6 walls of area (2h)^2
             if k % 50 == 0 and k >= min_steps:
-                unbal, _ = self.static_measure(F, wall_force)
+                unbal = self.unbalanced(F, wall_force)
                 if unbal < tol and (
                     not servo or abs(math.log(max(p, 1e-300) / p_target)) < 2 * _DEADBAND
                 ):

@@ -147,10 +147,11 @@ def random100k_packing(generate: bool, say) -> Path | None:
         print(f"bench: random100k generation failed:\n{done.stdout}{done.stderr}", file=sys.stderr)
         partial.unlink(missing_ok=True)
         return None
-    summary = done.stdout.strip().splitlines()
-    command = "gemwb " + " ".join(cmd[:-1] + ["reports/bench/cache/random100k.csv"])
-    info = {"generation_s": round(time.perf_counter() - t0, 1), "command": command}
-    info["summary"] = summary
+    info = {
+        "generation_s": round(time.perf_counter() - t0, 1),
+        "command": "gemwb " + " ".join(cmd[:-1] + ["reports/bench/cache/random100k.csv"]),
+        "summary": done.stdout.strip().splitlines(),
+    }
     (path.with_suffix(".json")).write_text(json.dumps(info, indent=1) + "\n")
     partial.replace(path)
     return path
@@ -390,7 +391,8 @@ def _null_for_nan(value):
 
 
 def _generation_lines(info) -> list[str]:
-    """The random100k packing's provenance: when the cache was made, and how long it took."""
+    """The cached random100k packing's provenance: its command, generation time and the
+    generator's summary line."""
     if not info:
         return []
     return [
