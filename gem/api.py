@@ -91,6 +91,7 @@ def run(
     try:
         with sc.materialised(work / "scene") as file_scene:
             r = read_run(engines.run(file_scene, engine, work / "run", progress=progress))
+        r.contacts  # read now: the directory is removed below
         r.path = None
         return _with_packing(r, sc)
     finally:

@@ -45,9 +45,22 @@ INT_CONTACT_COLUMNS = ("stage", "id1", "id2", "sliding")
 class Run:
     path: Path | None  # the run directory; None for a run kept in memory (gem.run)
     stages: pd.DataFrame
-    contacts: pd.DataFrame
+    contacts_data: pd.DataFrame | None  # None: read from the directory on first use
     meta: dict
     packing_data: object = None  # the Packing, when the run was made from one in memory
+
+    @property
+    def contacts(self) -> pd.DataFrame:
+        """The contacts table, read from the run directory when first asked for: most readers
+        of a run (the CLI's summary, sweeps' stage metrics) need only its stages, and random141's
+        contacts take longer to read than the rest of the run."""
+        if self.contacts_data is None:
+            self.contacts_data = read_contacts(self.path)
+        return self.contacts_data
+
+    @contacts.setter
+    def contacts(self, table: pd.DataFrame) -> None:
+        self.contacts_data = table
 
     @property
     def engine(self) -> str:
@@ -255,7 +268,8 @@ def recorded_stages(run: Run) -> set | None:
 
 
 def read_run(path) -> Run:
-    """Read a run directory back as DataFrames (``stages``, ``contacts``) and a dict (``meta``)."""
+    """Read a run directory back as DataFrames (``stages``, ``contacts``: read on first use)
+    and a dict (``meta``)."""
     from gem.core.errors import BadInput
 
     path = Path(path)
@@ -267,6 +281,5 @@ def read_run(path) -> Run:
             f"not a run directory: {CONTACTS_FILE} (or {LEGACY_CONTACTS_FILE}) missing", file=path
         )
     stages = pd.read_csv(path / "stages.csv")
-    contacts = read_contacts(path)
     meta = json.loads((path / "meta.json").read_text())
-    return Run(path=path, stages=stages, contacts=contacts, meta=meta)
+    return Run(path=path, stages=stages, contacts_data=None, meta=meta)

@@ -275,6 +275,9 @@ def simulate(scene, *, progress: bool | None = None):
             "factorizations": ws.linear.factorizations,
             "solves": ws.linear.solves,
             "iterations": ws.timing.iterations,
+            # of them, modified-Newton steps taken in the compiled loop (dense systems; its
+            # time is in evaluate_s, its back-substitutions in "solves")
+            "modified_steps": ws.timing.modified_steps,
             "stages": len(rows),
             "patterns_built": ws.patterns_built,
             # Newton steps solved by GMRES with the kept sparse factor, its iterations

@@ -109,6 +109,7 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
     first = None
     history = []
     it = 0
+    modified_failed = False
     while True:
         r = state.norm
         history.append(float(r))
@@ -129,18 +130,49 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
         if reason:
             return NewtonResult(False, z, state, it, r, reason, first, history)
         key = problem.tangent_key(state) if settings.reuse_factor else None
-        if key is not None and getattr(linear, "key", None) == key:
-            rtol = linear_rtol(history, settings.tolerance, linear)
-            dz = linear.solve_again(-state.residual, rtol)
-            if dz is not None and np.all(np.isfinite(dz)):
-                dz = problem.limit_step(z, dz)
-                trial = problem.evaluate(z + dz)
-                if trial.norm <= settings.contraction * r:
+        if key is not None and getattr(linear, "key", None) == key and not modified_failed:
+            # the problem's own compiled loop of the steps below, if it has one: it hands
+            # back at the first state these tests must see (so the window of stalled()
+            # and the iteration limit bound it)
+            swept = (
+                problem.modified_steps(
+                    z,
+                    state,
+                    linear,
+                    settings,
+                    settings.max_iterations - it,
+                    settings.stall_iterations - len(history)
+                    if settings.stall_iterations > 0
+                    else settings.max_iterations,
+                )
+                if hasattr(problem, "modified_steps")
+                else None
+            )
+            if swept is not None:
+                norms, step, z_swept, state_swept, next_fails = swept
+                if len(norms):
+                    history.extend(float(v) for v in norms[:-1])  # the last: at the top
                     if first is None:
-                        first = dz.copy()
-                    z, state = z + dz, trial
-                    it += 1
+                        first = step
+                    z, state = z_swept, state_swept
+                    it += len(norms)
+                    # a step from this state was tried and failed: straight to the Jacobian
+                    # after the tests at the top
+                    modified_failed = next_fails
                     continue
+                # no step taken: the back-substitution failed or did not contract
+            else:
+                rtol = linear_rtol(history, settings.tolerance, linear)
+                dz = linear.solve_again(-state.residual, rtol)
+                if dz is not None and np.all(np.isfinite(dz)):
+                    dz = problem.limit_step(z, dz)
+                    trial = problem.evaluate(z + dz)
+                    if trial.norm <= settings.contraction * r:
+                        if first is None:
+                            first = dz.copy()
+                        z, state = z + dz, trial
+                        it += 1
+                        continue
         J = problem.jacobian(z, state)
         if hasattr(linear, "solve_near"):
             # a sparse kept factor of the same pattern preconditions GMRES on J; it
@@ -179,3 +211,4 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
         z = z + alpha * dz
         state = trial
         it += 1
+        modified_failed = False

@@ -92,26 +92,25 @@ def make_workspace(model: Model, settings: Settings, frozen: np.ndarray) -> Work
     return ws
 
 
+def _per_sphere(model: Model, pairs: np.ndarray) -> np.ndarray:
+    """(N,) number of the given pairs each sphere is in (bincount: np.add.at is ~10x slower)."""
+    return np.bincount(pairs.ravel(), minlength=model.n).astype(int, copy=False)
+
+
 def loaded_contacts(model: Model, pairs: np.ndarray, contacts) -> np.ndarray:
     """(N,) number of load-carrying contacts (fn > 0) of every sphere."""
-    count = np.zeros(model.n, int)
-    np.add.at(count, pairs[contacts.fn > 0].ravel(), 1)
-    return count
+    return _per_sphere(model, pairs[contacts.fn > 0])
 
 
 def overlapping_contacts(model: Model, pairs: np.ndarray, contacts) -> np.ndarray:
     """(N,) number of contacts with positive overlap per sphere (geometry only: also those of
     detached spheres, whose contacts carry nothing while they are detached)."""
-    count = np.zeros(model.n, int)
-    np.add.at(count, pairs[contacts.overlap > 0].ravel(), 1)
-    return count
+    return _per_sphere(model, pairs[contacts.overlap > 0])
 
 
 def touching_contacts(model: Model, pairs: np.ndarray, contacts) -> np.ndarray:
     """(N,) number of touching or overlapping contacts (they carry stiffness) per sphere."""
-    count = np.zeros(model.n, int)
-    np.add.at(count, pairs[contacts.active].ravel(), 1)
-    return count
+    return _per_sphere(model, pairs[contacts.active])
 
 
 @dataclass

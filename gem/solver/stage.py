@@ -14,12 +14,13 @@ contact closes outside it, and the snap-through test.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gem.solver import assembly, kinematics, newton, residual
+from gem.solver import assembly, kinematics, modified_newton, newton, residual
 from gem.solver.linear import LinearSolver
 from gem.solver.settings import Settings
 
@@ -38,6 +39,20 @@ class Model:
     @property
     def n(self) -> int:
         return len(self.radius)
+
+    # fixed for the path, so computed once (every stage problem uses them)
+    @functools.cached_property
+    def boundary_index(self) -> np.ndarray:
+        return np.flatnonzero(self.boundary)
+
+    @functools.cached_property
+    def boundary_arm(self) -> np.ndarray:
+        """(X_b − c) of the boundary spheres, c = 0."""
+        return self.ref_pos[self.boundary_index]
+
+    @functools.cached_property
+    def r_min(self) -> float:
+        return self.radius.min()
 
 
 @dataclass
@@ -82,6 +97,7 @@ class Timing:
     evaluate_s: float = 0.0
     assemble_s: float = 0.0
     iterations: int = 0
+    modified_steps: int = 0  # iterations taken by the compiled modified-Newton loop
 
 
 class Workspace:
@@ -209,6 +225,8 @@ class StageState:
     residual: np.ndarray  # [R; G]
     norm: float
     pairs: np.ndarray  # the candidate list evaluated
+    # Newton's sliding set (StageProblem.newton_sliding), computed once per state
+    newton_sliding: np.ndarray | None = None
 
 
 class StageProblem:
@@ -234,13 +252,13 @@ class StageProblem:
         self.pairs, self.target, self.linear, self.timing = pairs, target, ws.linear, ws.timing
         self.ft_old, self.n_old, self.slid = carry_history(eq, pairs, model.n, sliding=True)
         self.pattern = ws.pattern(pairs)
-        self.bidx = np.flatnonzero(model.boundary)
-        self.arm = model.ref_pos[self.bidx]  # (X_b − c), c = 0
+        self.bidx = model.boundary_index
+        self.arm = model.boundary_arm
         self.strain_control = (
             np.zeros(3, bool) if strain_control is None else np.asarray(strain_control, bool)
         )
         self.target_strain = np.zeros(3) if target_strain is None else target_strain
-        self.r_min = model.radius.min()
+        self.r_min = model.r_min
         # contacts of detached spheres carry nothing while they are detached: the sphere is
         # out of the model until it rejoins (path.py), so the rest stays in exact balance
         frozen = ws.frozen
@@ -256,6 +274,7 @@ class StageProblem:
         if beta is None:
             beta = 0.0 if ws.linear.dense else SLIDING_STIFFNESS
         self.sliding_stiffness, self._beta, self._last_status = float(beta), 0.0, None
+        self._args = None  # the compiled residual's fixed arguments (_trial_args)
 
     def start(self) -> np.ndarray:
         """z at the last equilibrium (with a prescribed strain already at its target)."""
@@ -284,55 +303,105 @@ class StageProblem:
             return z
         return z + (np.dot(load, last) / np.dot(last, last)) * eq.step
 
-    def evaluate(self, z) -> StageState:
-        t = time.perf_counter()
-        model, law, pattern = self.model, self.model.law, self.pattern
-        nf = self.dofs.n_free
-        out = residual.trial_state(
-            np.asarray(z, np.float64),
-            nf,
-            self._free,
-            self.bidx,
-            self.arm,
-            self.eq.u,
-            self.eq.strain,
-            model.ref_pos,
-            self._pairs,
-            model.radius,
-            self.ft_old,
-            self.n_old,
-            float(law.kn),
-            float(law.kt),
-            float(law.mu),
-            float(law.touch_tol),
-            bool(self.settings.small),
-            bool(self.dofs.rotations),
-            self._silent,
-            pattern.vec_col,
-            pattern.vec_coef,
-            pattern.vec_src,
-            pattern.size,
-            self._target,
-            self.strain_control,
-            self._target_strain,
-            float(model.volume0),
-            float(model.p_scale),
-            float(self.r_min),
-        )
+    def _trial_args(self) -> tuple:
+        """The arguments of the compiled residual after z (fixed for the problem)."""
+        if self._args is None:
+            model, law, pattern = self.model, self.model.law, self.pattern
+            self._args = (
+                self.dofs.n_free,
+                self._free,
+                self.bidx,
+                self.arm,
+                self.eq.u,
+                self.eq.strain,
+                model.ref_pos,
+                self._pairs,
+                model.radius,
+                self.ft_old,
+                self.n_old,
+                float(law.kn),
+                float(law.kt),
+                float(law.mu),
+                float(law.touch_tol),
+                bool(self.settings.small),
+                bool(self.dofs.rotations),
+                self._silent,
+                pattern.vec_col,
+                pattern.vec_coef,
+                pattern.vec_src,
+                pattern.size,
+                self._target,
+                self.strain_control,
+                self._target_strain,
+                float(model.volume0),
+                float(model.p_scale),
+                float(self.r_min),
+            )
+        return self._args
+
+    def _state(self, z, out) -> StageState:
+        """The state of the compiled residual's outputs ``out`` at z."""
         u, fc, Q, res, norm = out[0], out[13], out[14], out[15], out[16]
-        st = kinematics.ContactState(*out[1:13])
-        self.timing.evaluate_s += time.perf_counter() - t
         return StageState(
-            model.ref_pos + u,
+            self.model.ref_pos + u,
             u,
-            z[nf:],
-            st,
+            z[self.dofs.n_free :],
+            kinematics.ContactState(*out[1:13]),
             fc,
             Q,
             res,
             norm,
             self.pairs,
         )
+
+    def evaluate(self, z) -> StageState:
+        t = time.perf_counter()
+        out = residual.trial_state(np.asarray(z, np.float64), *self._trial_args())
+        self.timing.evaluate_s += time.perf_counter() - t
+        return self._state(z, out)
+
+    def modified_steps(self, z, state: StageState, linear, settings, iterations_left, steps_left):
+        """Newton's modified steps with the linear solver's kept dense factor, compiled
+        (gem.solver.modified_newton), from z while they contract and keep the statuses of
+        ``state`` (whose tangent key is the factor's). None without a dense factor.
+
+        Returns (norms of the accepted states, first step, z, state, whether the step from
+        that state was tried and failed): with no step accepted, z and state are the given
+        ones."""
+        factor = linear.dense_factor()
+        if factor is None or steps_left <= 0 or iterations_left <= 0:
+            return None
+        lu, piv1 = factor
+        t = time.perf_counter()
+        code, accepted, norms, first, z_new, solves, out = modified_newton.steps(
+            np.asarray(z, np.float64),
+            state.residual,
+            float(state.norm),
+            lu,
+            piv1,
+            state.contacts.active,
+            self.newton_sliding(state),
+            self.slid,
+            float(self.model.law.mu),
+            AT_LIMIT,
+            self.dofs.n_free,
+            float(self.r_min),
+            self.eq.strain,
+            float(self.settings.max_strain_increment),
+            float(settings.tolerance),
+            float(settings.contraction),
+            int(iterations_left),
+            int(steps_left),
+            self._trial_args(),
+        )
+        linear.solves += solves
+        self.timing.evaluate_s += time.perf_counter() - t
+        self.timing.modified_steps += accepted
+        failed = code != modified_newton.STOPPED
+        if accepted == 0:
+            return norms, None, z, state, failed
+        new_state = self.evaluate(z_new) if failed else self._state(z_new, out)
+        return norms, first, z_new, new_state, failed
 
     def jacobian(self, z, state: StageState):
         """d[R; G]/dz: −TᵀKT on the free rows; TᵀKT − target·dW/dε on the stress rows."""
@@ -347,8 +416,7 @@ class StageProblem:
         converge (random10k's first stage); the Krylov iteration runs on the Jacobian."""
         cs = state.contacts
         law = self.model.law
-        sliding = cs.sliding | self.continued_sliding(cs)
-        k = np.where(sliding, SLIDING_STIFFNESS * law.kt, law.kt)
+        k = np.where(self.newton_sliding(state), SLIDING_STIFFNESS * law.kt, law.kt)
         return self._matrix(state, kinematics.spring_tangent(cs, law.kn, k), dense=False)
 
     def _matrix(self, state: StageState, contacts: kinematics.ContactState, dense: bool):
@@ -393,6 +461,13 @@ class StageProblem:
         at[candidates] = trial >= (1.0 - AT_LIMIT) * self.model.law.mu * cs.fn[candidates]
         return at
 
+    def newton_sliding(self, state: StageState) -> np.ndarray:
+        """The contacts sliding in Newton's tangent: sliding, or :meth:`continued_sliding`."""
+        if state.newton_sliding is None:
+            cs = state.contacts
+            state.newton_sliding = cs.sliding | self.continued_sliding(cs)
+        return state.newton_sliding
+
     def newton_contacts(self, state: StageState) -> kinematics.ContactState:
         """The contact tangents Newton uses: the consistent ones, with two exceptions that
         change only Newton's path (the residual, so the equilibrium, is untouched).
@@ -407,8 +482,8 @@ class StageProblem:
           other sphere (random10k's first consolidation stage: no convergence in 40
           iterations at any of 5 sub-steps)."""
         cs = state.contacts
-        at = self.continued_sliding(cs)
-        sliding = cs.sliding | at
+        sliding = self.newton_sliding(state)
+        at = sliding & ~cs.sliding
         D = cs.D
         if at.any():
             law = self.model.law
@@ -440,9 +515,9 @@ class StageProblem:
     def tangent_key(self, state: StageState) -> bytes:
         """Same candidate list (pattern) and same stick/slip/open status of every contact
         in Newton's tangent (newton_contacts)."""
-        cs = state.contacts
-        sliding = cs.sliding | self.continued_sliding(cs)
-        status = cs.active.astype(np.int8) + 2 * sliding.astype(np.int8)
+        status = state.contacts.active.astype(np.int8) + 2 * self.newton_sliding(state).astype(
+            np.int8
+        )
         return b"%d:" % self.pattern.serial + status.tobytes() + self.strain_control.tobytes()
 
     def limit_step(self, z, dz):
