@@ -27,6 +27,14 @@ from gem.core.packing import contact_pairs, find_rattlers, read_packing
 from gem.packings import random as rp
 
 D_MIN, D_MAX = 0.4, 0.8
+
+
+def rp_pardiso() -> bool:
+    from gem.core.pardiso import pardiso_available
+
+    return pardiso_available()
+
+
 PACKINGS = ROOT / "reference_runs" / "packings"
 MOVE_BOUND = 0.025  # cm (6 % of d_min): deflation relaxes the jamming overlaps (mean 1e-3 d);
 # measured deflation_max_move 0.0072 (n = 250, seed 7), 0.0096 (1000), 0.021 (10^4, seed 1)
@@ -150,3 +158,52 @@ def test_cli_needs_n(capsys):
     assert main(["pack", "random", "-o", "/nonexistent/x.csv"]) == 2
     err = capsys.readouterr().err
     assert "--n" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.skipif(not rp_pardiso(), reason="PARDISO (pypardiso) not installed")
+def test_deflation_step_solvers_agree():
+    """The deflation's Gauss–Newton step has two solvers (LSQR below
+    _DIRECT_DEFLATION_FROM spheres, the damped normal equations by a sparse LU above).
+    Problem: random1k's centres moved by uniform noise of 2e-3 cm, deflated back to its own
+    contact overlaps. Both must reach the distances to round-off (1e-13 cm) and hold the
+    same pairs apart; their centres may differ by the damping's bias along the network's
+    soft directions, which must stay far below the overlaps deflated to (1e-5 r, ~3e-6
+    cm): 1e-8 cm (measured 1.9e-10 here, 4e-9 at 10^4 spheres)."""
+    p = read_packing(PACKINGS / "random1k.csv")
+    pairs, ov = contact_pairs(p.pos, p.radius, 0.0)
+    start = p.pos + np.random.default_rng(3).uniform(-2e-3, 2e-3, p.pos.shape)
+    gap = 1e-5 * p.radius.mean()
+    by_lsqr = rp._deflate(start, p.radius, pairs, ov, gap, direct=False)
+    by_lu = rp._deflate(start, p.radius, pairs, ov, gap, direct=True)
+    assert by_lsqr[2] < 1e-13 and by_lu[2] < 1e-13
+    assert by_lsqr[1] == by_lu[1]
+    assert np.abs(by_lsqr[0] - by_lu[0]).max() < 1e-8
+    assert by_lsqr[1] > 0  # the noise brings pairs into contact: the hold-apart path runs
+
+
+@pytest.mark.parametrize("direct", [False, True])
+def test_deflation_reports_inconsistent_constraints(direct):
+    """Distances no placement can meet: three unit spheres asked to touch pairwise in a chain
+    (0–1 and 1–2 at 2) with 0–2 at 5 > 2 + 2 (the triangle inequality). Whatever the solver,
+    the deflation's residual must say so (at least a third of the 1 cm excess stays in some
+    distance) instead of a converged-looking 1e-15."""
+    pos = np.array([[0.0, 0.0, 0.0], [2.0, 0.1, 0.0], [4.0, 0.0, 0.0]])
+    radius = np.ones(3)
+    pairs = np.array([[0, 1], [1, 2], [0, 2]])
+    target = np.array([0.0, 0.0, -3.0])  # overlap = r_i + r_j - distance
+    _, _, resid = rp._deflate(pos, radius, pairs, target, 1e-6, direct=direct)
+    assert resid > 0.3
+
+
+def test_cli_reports_a_failed_deflation(monkeypatch, capsys, tmp_path):
+    """A deflation that did not converge ends `gemwb pack random` with exit 1, one line
+    naming the residual and no packing written (simulated: _deflate's residual replaced)."""
+    from gem.cli import main
+
+    real = rp._deflate
+    monkeypatch.setattr(rp, "_deflate", lambda *a, **k: (*real(*a, **k)[:2], 0.5))
+    out = tmp_path / "p.csv"
+    assert main(["pack", "random", "--n", "60", "-o", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "deflation did not converge" in err and "Traceback" not in err
+    assert not out.exists()

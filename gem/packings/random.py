@@ -52,6 +52,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from gem.core.errors import EngineError
 from gem.core.packing import (  # noqa: F401
     cage_margin,
     cage_margins,
@@ -435,20 +436,74 @@ def _fit_in_cage(x, radius, i, k=24, max_iter=200):
     return p, t
 
 
-def _deflate(pos, radius, pairs, target, gap, max_iter=20):
+_DIRECT_DEFLATION_FROM = 20_000  # spheres; below, LSQR (the committed packings' bytes)
+
+
+_DIVERGED = 10.0  # a Gauss–Newton round whose distance error grows this much has failed
+_DAMPING_REL = 1e-9  # of the largest diagonal entry of jacᵀ jac: the direct step's shift
+
+
+def _eye(n):
+    from scipy.sparse import identity
+
+    return identity(n, format="csc")
+
+
+def _min_norm_step(jac, rhs, lu=None):
+    """The least-norm dx with jac·dx = rhs (jac: m constraints x 3n coordinates).
+
+    Two solvers. LSQR from zero (``lu`` None): ~10³ iterations per step at 10⁴ spheres,
+    and beyond 44 minutes for the deflation at 10⁵. Direct: the damped normal equations
+    (jacᵀ jac + λ I) dx = jacᵀ rhs, λ = _DAMPING_REL · max diag, by a sparse LU (``lu``, a
+    :class:`gem.core.pardiso.Pardiso` that keeps its analysis while the constraints stay
+    the same). Damped, because at 10⁵ spheres the constraints are not independent (the
+    held-apart pairs over-constrain clusters): the undamped Gram system jac jacᵀ y = rhs
+    was singular there and its step threw the packing apart (residual 3·10⁹ after 15
+    minutes), while LSQR handles that by least squares. Rigid and floppy motions get no
+    displacement either way (jacᵀ rhs has none). λ = 10⁻⁹: at random10k's jammed state the
+    deflated centres are 4·10⁻⁹ cm from LSQR's (10⁻¹²: 10⁻⁶ cm, the factor's round-off in
+    the soft directions; 10⁻⁶: 4·10⁻⁶ cm, the damping's bias), with the same 767 held-apart
+    pairs; 6 s against LSQR's 40 s. The solvers differ in the last bits, so the committed
+    packings (up to 10⁴ spheres) stay on LSQR and keep their bytes."""
+    if lu is not None:
+        normal = (jac.T @ jac).tocsc()
+        shift = _DAMPING_REL * normal.diagonal().max()
+        lu.factorize((normal + shift * _eye(normal.shape[0])).tocsc())
+        return lu.solve(jac.T @ rhs)
+    from scipy.sparse.linalg import lsqr
+
+    return lsqr(jac, rhs, atol=1e-14, btol=1e-14, iter_lim=20 * jac.shape[0])[0]
+
+
+def _deflate(pos, radius, pairs, target, gap, max_iter=20, direct=None):
     """Move the centres so that contact c has overlap target[c], keeping its network.
 
     Gauss–Newton on the contact distances |xj - xi| = ri + rj - target: each step is
-    the minimum-norm displacement (LSQR from zero) that corrects the distances to first
-    order, so no rigid motion and no needless change creeps in. The contact network is
-    that of the jammed state; only the overlaps shrink -- uniformly scaled forces of an
-    equilibrated network stay balanced to first order. Pairs that were not in contact
-    must stay apart: any that would come within ``gap`` of touching is held at that gap
-    by an extra distance constraint, and the solve repeated.
+    the minimum-norm displacement that corrects the distances to first order
+    (:func:`_min_norm_step`), so no rigid motion and no needless change creeps in. The
+    contact network is that of the jammed state; only the overlaps shrink -- uniformly
+    scaled forces of an equilibrated network stay balanced to first order. Pairs that
+    were not in contact must stay apart: any that would come within ``gap`` of touching
+    is held at that gap by an extra distance constraint, and the solve repeated.
+    ``direct``: the step's solver (None: direct from ``_DIRECT_DEFLATION_FROM`` spheres).
     Returns (positions, number of held-apart pairs, final max distance residual).
     """
+    from gem.core.pardiso import Pardiso, pardiso_available
+
+    n = len(radius)
+    if direct is None:
+        direct = n >= _DIRECT_DEFLATION_FROM
+    lu = Pardiso() if direct and pardiso_available() else None
+    try:
+        return _gauss_newton(pos, radius, pairs, target, gap, max_iter, lu)
+    finally:
+        if lu is not None:
+            lu.release()
+
+
+def _gauss_newton(pos, radius, pairs, target, gap, max_iter, lu):
+    """:func:`_deflate`'s iteration, its steps by :func:`_min_norm_step` with ``lu``."""
     from scipy.sparse import csr_matrix
-    from scipy.sparse.linalg import lsqr
 
     n = len(radius)
     x = pos.copy()
@@ -458,19 +513,26 @@ def _deflate(pos, radius, pairs, target, gap, max_iter=20):
     for _outer in range(5):
         m = len(cons)
         rows = np.repeat(np.arange(m), 6)
+        first = None
         for _ in range(max_iter):
             d = x[cons[:, 1]] - x[cons[:, 0]]
             dist = np.linalg.norm(d, axis=1)
             g = dist - dist_target
-            if np.max(np.abs(g)) < 1e-6 * gap:
+            worst = np.max(np.abs(g))
+            if worst < 1e-6 * gap:
                 break
+            first = worst if first is None else first
+            if worst > _DIVERGED * first:
+                # inconsistent constraints (held-apart pairs against contacts): the steps
+                # throw spheres apart; the caller reports it (the residual returned)
+                return x, held, float(worst)
             nrm = d / dist[:, None]
             cols = np.concatenate(
                 [3 * cons[:, [0]] + np.arange(3), 3 * cons[:, [1]] + np.arange(3)], axis=1
             )
             vals = np.concatenate([-nrm, nrm], axis=1)
             jac = csr_matrix((vals.ravel(), (rows, cols.ravel())), shape=(m, 3 * n))
-            dx = lsqr(jac, -g, atol=1e-14, btol=1e-14, iter_lim=20 * m)[0]
+            dx = _min_norm_step(jac, -g, lu)
             x += dx.reshape(n, 3)
         # non-contacts that came (nearly) into contact: hold them apart and redo
         keys_all = cons[:, 0].astype(np.int64) * n + cons[:, 1]
@@ -860,6 +922,13 @@ def generate_large(
     tov = np.maximum(ov * (target / ov[ov > 0].mean()), _OVERLAP_FLOOR * target)
     x_before = x.copy()
     x, n_held, resid = _deflate(x, radius, pairs, tov, target)
+    if not resid <= 0.1 * target:
+        raise EngineError(
+            f"pack random --n {n}: the deflation did not converge (contact distances off by "
+            f"up to {resid:.3g} cm after {time.perf_counter() - t2:.0f} s, {n_held} pairs held "
+            f"apart; tolerance {0.1 * target:.3g} cm): the held-apart pairs made the distance "
+            "constraints inconsistent (docs/decisions.md §11)"
+        )
     # the shell stays the one decided on the jammed state: deflation moves spheres by up
     # to the jamming overlaps (~1e-2 d; stats["deflation_max_move"]), and re-deciding it
     # on the final geometry turned uncaged wall spheres internal (a cascade of removals).
