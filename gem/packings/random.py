@@ -443,12 +443,6 @@ _DIVERGED = 10.0  # a Gauss–Newton round whose distance error grows this much 
 _DAMPING_REL = 1e-9  # of the largest diagonal entry of jacᵀ jac: the direct step's shift
 
 
-def _eye(n):
-    from scipy.sparse import identity
-
-    return identity(n, format="csc")
-
-
 def _min_norm_step(jac, rhs, lu=None):
     """The least-norm dx with jac·dx = rhs (jac: m constraints x 3n coordinates).
 
@@ -466,9 +460,11 @@ def _min_norm_step(jac, rhs, lu=None):
     pairs; 6 s against LSQR's 40 s. The solvers differ in the last bits, so the committed
     packings (up to 10⁴ spheres) stay on LSQR and keep their bytes."""
     if lu is not None:
-        normal = (jac.T @ jac).tocsc()
+        from scipy.sparse import identity
+
+        normal = jac.T @ jac
         shift = _DAMPING_REL * normal.diagonal().max()
-        lu.factorize((normal + shift * _eye(normal.shape[0])).tocsc())
+        lu.factorize((normal + shift * identity(normal.shape[0], format="csr")).tocsc())
         return lu.solve(jac.T @ rhs)
     from scipy.sparse.linalg import lsqr
 

@@ -134,20 +134,13 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
             # the problem's own compiled loop of the steps below, if it has one: it hands
             # back at the first state these tests must see (so the window of stalled()
             # and the iteration limit bound it)
-            swept = (
-                problem.modified_steps(
-                    z,
-                    state,
-                    linear,
-                    settings,
-                    settings.max_iterations - it,
-                    settings.stall_iterations - len(history)
-                    if settings.stall_iterations > 0
-                    else settings.max_iterations,
+            swept = None
+            if hasattr(problem, "modified_steps"):
+                window = settings.stall_iterations
+                window = window - len(history) if window > 0 else settings.max_iterations
+                swept = problem.modified_steps(
+                    z, state, linear, settings, settings.max_iterations - it, window
                 )
-                if hasattr(problem, "modified_steps")
-                else None
-            )
             if swept is not None:
                 norms, step, z_swept, state_swept, next_fails = swept
                 if len(norms):

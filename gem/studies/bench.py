@@ -8,8 +8,9 @@ Sizes (N ≈ 10², 10³, 10⁴, 10⁵), two families:
 - ``random``: random141, random1k, random10k (committed scenes and packings), random100k
   (random10k's scene on a packing that ``--generate`` makes with ``gemwb pack random
   --n 100000 --seed 1`` into ``reports/bench/cache/``, before the budget's clock starts,
-  and later benches reuse: about an hour on this machine, most of it the deflation, see
-  docs/decisions.md §11; without it and without a cached packing the case is skipped);
+  and later benches reuse; without it and without a cached packing the case is skipped.
+  At present it fails at 10⁵: the deflation's third round, about half an hour in, meets
+  inconsistent constraints and the generator exits 1, docs/decisions.md §11);
 - ``fcc``: FCC blocks of n = 3, 6, 13, 29 cells (172, 1099, 9842, 102 690 spheres;
   :func:`gem.packings.lattice.fcc_block`, fcc14's contact law, small-displacement
   geometry). Their answer is exact: the affine field, so before slip the lateral-to-axial
@@ -539,7 +540,8 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--generate",
         action="store_true",
-        help="generate random100k's packing first if it is not cached (about an hour)",
+        help="generate random100k's packing first if it is not cached (long; its "
+        "deflation fails at 10^5 at present: docs/decisions.md §11)",
     )
     args = ap.parse_args(argv)
     cases = {c.label: c for c in CASES}
@@ -596,7 +598,8 @@ def main(argv=None) -> int:
                         engine,
                         "skipped",
                         "packing not generated: run with --generate (gemwb pack random "
-                        "--n 100000, about an hour; cached in reports/bench/cache)",
+                        "--n 100000; at present its deflation fails at 10^5, "
+                        "docs/decisions.md §11)",
                     )
                 )
                 continue
