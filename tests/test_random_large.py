@@ -160,38 +160,74 @@ def test_cli_needs_n(capsys):
     assert "--n" in err and len(err.strip().splitlines()) == 1
 
 
+def _clearances(x, radius, pairs):
+    """(max |overlap - its target| over the contacts, least gap over the non-contacts)."""
+    n = len(radius)
+    near, ov = contact_pairs(x, radius, 1e-2)
+    contact = np.isin(rp._pair_keys(near, n), rp._pair_keys(pairs, n))
+    return ov[contact], -ov[~contact].max()
+
+
 @pytest.mark.skipif(not rp_pardiso(), reason="PARDISO (pypardiso) not installed")
-def test_deflation_step_solvers_agree():
-    """The deflation's Gauss–Newton step has two solvers (LSQR below
-    _DIRECT_DEFLATION_FROM spheres, the damped normal equations by a sparse LU above).
+def test_deflation_methods_meet_the_same_constraints():
+    """The deflation holds non-contacts apart two ways: equalities for good, by LSQR
+    (below _ACTIVE_SET_FROM spheres), or an active set by a damped sparse LU (above).
     Problem: random1k's centres moved by uniform noise of 2e-3 cm, deflated back to its own
-    contact overlaps. Both must reach the distances to round-off (1e-13 cm) and hold the
-    same pairs apart; their centres may differ by the damping's bias along the network's
-    soft directions, which must stay far below the overlaps deflated to (1e-5 r, ~3e-6
-    cm): 1e-8 cm (measured 1.9e-10 here, 4e-9 at 10^4 spheres)."""
+    contact overlaps with gap = 1e-5 r. Both must meet every contact's overlap to
+    round-off (1e-13 cm) and end every non-contact at least the gap from touching (less
+    1e-6 gap: the convergence test); the active set holds fewer pairs (only those that
+    push). Their centres are not compared: the network has soft modes, so the same
+    distances are met by placements that differ by the order of the noise (2e-3 cm here)
+    once the two hold different pairs."""
     p = read_packing(PACKINGS / "random1k.csv")
     pairs, ov = contact_pairs(p.pos, p.radius, 0.0)
     start = p.pos + np.random.default_rng(3).uniform(-2e-3, 2e-3, p.pos.shape)
     gap = 1e-5 * p.radius.mean()
-    by_lsqr = rp._deflate(start, p.radius, pairs, ov, gap, direct=False)
-    by_lu = rp._deflate(start, p.radius, pairs, ov, gap, direct=True)
-    assert by_lsqr[2] < 1e-13 and by_lu[2] < 1e-13
-    assert by_lsqr[1] == by_lu[1]
-    assert np.abs(by_lsqr[0] - by_lu[0]).max() < 1e-8
-    assert by_lsqr[1] > 0  # the noise brings pairs into contact: the hold-apart path runs
+    rounds = rp._deflate(start, p.radius, pairs, ov, gap, active_set=False)
+    active = rp._deflate(start, p.radius, pairs, ov, gap, active_set=True)
+    for x, held, resid in (rounds, active):
+        assert resid < 1e-13
+        overlaps, least_gap = _clearances(x, p.radius, pairs)
+        assert np.abs(overlaps - ov).max() < 1e-13
+        assert least_gap > gap * (1 - 1e-6)
+    assert 0 < active[1] <= rounds[1]  # the noise brings pairs into contact: both hold some
 
 
-@pytest.mark.parametrize("direct", [False, True])
-def test_deflation_reports_inconsistent_constraints(direct):
+@pytest.mark.skipif(not rp_pardiso(), reason="PARDISO (pypardiso) not installed")
+def test_active_set_releases_a_pair_the_step_parts():
+    """Unit spheres A = 0 and B = (1.99, 0, 0) overlap by 0.01 and must just touch (target
+    0); C, not in contact, starts at B + (2 + gap/2) u, u = (-0.3, 0.954, 0)/|.|, within
+    the gap of B. Parting A and B moves B along +x, away from C (u has a -x part), so the
+    pair B–C needs no holding. The active set holds it when solving the first step, finds
+    its multiplier pulling, and re-solves that step without it: C, then bound by nothing,
+    does not move at all, no pair is held at the end, A–B touch to round-off and B–C end
+    more than the gap apart."""
+    u = np.array([-0.3, 0.954, 0.0]) / np.linalg.norm([-0.3, 0.954, 0.0])
+    gap = 1e-6
+    pos = np.array([[0.0, 0.0, 0.0], [1.99, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    pos[2] = pos[1] + (2 + gap / 2) * u
+    radius = np.ones(3)
+    pairs, target = np.array([[0, 1]]), np.array([0.0])
+    x, held, resid = rp._deflate(pos, radius, pairs, target, gap, active_set=True)
+    assert held == 0 and resid < 1e-12
+    assert abs(np.linalg.norm(x[1] - x[0]) - 2.0) < 1e-12
+    assert np.linalg.norm(x[2] - x[1]) > 2 + gap
+    assert np.array_equal(x[2], pos[2])
+
+
+@pytest.mark.parametrize("active_set", [False, True])
+def test_deflation_reports_inconsistent_constraints(active_set):
     """Distances no placement can meet: three unit spheres asked to touch pairwise in a chain
-    (0–1 and 1–2 at 2) with 0–2 at 5 > 2 + 2 (the triangle inequality). Whatever the solver,
+    (0–1 and 1–2 at 2) with 0–2 at 5 > 2 + 2 (the triangle inequality). Whatever the method,
     the deflation's residual must say so (at least a third of the 1 cm excess stays in some
     distance) instead of a converged-looking 1e-15."""
+    if active_set and not rp_pardiso():
+        pytest.skip("PARDISO (pypardiso) not installed")
     pos = np.array([[0.0, 0.0, 0.0], [2.0, 0.1, 0.0], [4.0, 0.0, 0.0]])
     radius = np.ones(3)
     pairs = np.array([[0, 1], [1, 2], [0, 2]])
     target = np.array([0.0, 0.0, -3.0])  # overlap = r_i + r_j - distance
-    _, _, resid = rp._deflate(pos, radius, pairs, target, 1e-6, direct=direct)
+    _, _, resid = rp._deflate(pos, radius, pairs, target, 1e-6, active_set=active_set)
     assert resid > 0.3
 
 

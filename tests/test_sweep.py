@@ -331,3 +331,26 @@ def test_cache_hit_needs_the_points_own_run_directory(cage, tmp_path):
     assert not again["cached"]
     same = [k for k in first["stages"] if k != "wall_s"]
     assert {k: again["stages"][k] for k in same} == {k: first["stages"][k] for k in same}
+
+
+def test_gem_cache_key_follows_the_source(tmp_path, cage):
+    """GEM's engine version carries a digest of the source (names and bytes), so a sweep's
+    cache misses after any code change: one changed byte or a renamed file changes it,
+    an identical copy does not, and the scene's cache key changes with the version."""
+    from gem.core.scene import load_scene
+    from gem.engines.gem import source_digest
+    from gem.studies.sweep import cache_key
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for root in (a, b):
+        (root / "sub").mkdir(parents=True)
+        (root / "x.py").write_text("x = 1\n")
+        (root / "sub" / "y.py").write_text("y = 2\n")
+    assert source_digest(a) == source_digest(b)
+    (b / "x.py").write_text("x = 2\n")
+    assert source_digest(a) != source_digest(b)
+    (b / "x.py").write_text("x = 1\n")
+    (b / "sub" / "y.py").rename(b / "sub" / "z.py")
+    assert source_digest(a) != source_digest(b)
+    scene = load_scene(cage)
+    assert cache_key(scene, "gem", "v (source aaa)") != cache_key(scene, "gem", "v (source bbb)")

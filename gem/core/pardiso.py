@@ -52,7 +52,8 @@ def pardiso_available() -> bool:
 
 
 class Pardiso:
-    """MKL PARDISO LU (mtype 11) with the analysis kept per sparsity pattern.
+    """MKL PARDISO LU (mtype 11), or Cholesky (mtype 2, ``spd``), with the analysis kept
+    per sparsity pattern.
 
     Takes CSC matrices as the scatter builds them (read as CSR of Aᵀ, solved transposed:
     no format conversion) and keeps the 1-based index arrays of the analysed pattern, so a
@@ -62,11 +63,16 @@ class Pardiso:
     a preconditioner, not a solver — :class:`LinearSolver` always refines its answers by
     GMRES in double precision. Measured on random10k's stage Jacobian (44 475 unknowns,
     nnz(LU) 3.8·10⁷): factorisation 2.1–2.3 s → 1.0–1.2 s, back-substitution 36 → 28 ms,
-    relative residual of one solve 6·10⁻⁵."""
+    relative residual of one solve 6·10⁻⁵.
 
-    def __init__(self, single: bool = False):
+    ``spd``: the matrix is symmetric positive definite and only its lower half is read.
+    Measured on the deflation's damped normal equations at random10k (29 952 unknowns):
+    analysis, factorisation and solve 0.43–0.50 s against the LU's 0.84–0.96 s."""
+
+    def __init__(self, single: bool = False, spd: bool = False):
         self._pardiso = _mkl_pardiso()
         self.single = single
+        self.spd = spd  # symmetric positive definite: Cholesky (mtype 2) of the lower half
         self.dtype = np.float32 if single else np.float64
         self.pt = np.zeros(64, np.int64)
         self.iparm = np.zeros(64, np.int32)
@@ -76,7 +82,9 @@ class Pardiso:
         ip[7] = 0  # iterative refinement (2 steps) only after perturbed pivots
         ip[9] = 6 if single else 13  # pivot perturbation 1e-6 / 1e-13
         ip[10] = 1  # scaling
-        ip[11] = 2  # CSC given as CSR of the transpose: solve Aᵀ x = b for that matrix
+        # CSC given as CSR of the transpose: solve Aᵀ x = b for that matrix (symmetric: the
+        # lower half's CSC is the upper half's CSR, what mtype 2 reads)
+        ip[11] = 0 if spd else 2
         ip[12] = 0  # no weighted matching
         ip[17] = -1  # report nnz(LU)
         ip[27] = 1 if single else 0  # precision of the factor and of the solves
@@ -100,7 +108,7 @@ class Pardiso:
             self.pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
             ctypes.byref(ctypes.c_int32(1)),
             ctypes.byref(ctypes.c_int32(1)),
-            ctypes.byref(ctypes.c_int32(11)),
+            ctypes.byref(ctypes.c_int32(2 if self.spd else 11)),
             ctypes.byref(ctypes.c_int32(phase)),
             ctypes.byref(ctypes.c_int32(n)),
             real(data.ctypes.data),
@@ -127,7 +135,7 @@ class Pardiso:
         )
 
     def factorize(self, A) -> None:
-        A = sp.csc_matrix(A)
+        A = sp.tril(A, format="csc") if self.spd else sp.csc_matrix(A)
         A.sort_indices()
         if not self.same_pattern(A):
             self.release()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 import sys
 import time
@@ -27,7 +29,24 @@ NAME = "gem"
 
 
 def version() -> str:
-    return f"gem-workbench {WORKBENCH_VERSION}"
+    """The release and a digest of the source: GEM's answers and wall times follow the
+    code, so a sweep's cache (keyed by this string) must not hand back a run of other code
+    under the same release number."""
+    return f"gem-workbench {WORKBENCH_VERSION} (source {_package_digest()})"
+
+
+@functools.lru_cache(maxsize=1)
+def _package_digest() -> str:
+    return source_digest(Path(__file__).resolve().parents[1])
+
+
+def source_digest(root: Path) -> str:
+    """SHA-256 (first 12 hex digits) of the Python files under ``root``, their relative
+    names and bytes."""
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:12]
 
 
 def show_progress(progress: bool | None) -> bool:

@@ -436,83 +436,117 @@ def _fit_in_cage(x, radius, i, k=24, max_iter=200):
     return p, t
 
 
-_DIRECT_DEFLATION_FROM = 20_000  # spheres; below, LSQR (the committed packings' bytes)
+_ACTIVE_SET_FROM = 20_000  # spheres; below, equalities by LSQR (the committed packings' bytes)
 
 
-_DIVERGED = 10.0  # a Gauss–Newton round whose distance error grows this much has failed
-_DAMPING_REL = 1e-9  # of the largest diagonal entry of jacᵀ jac: the direct step's shift
+_DIVERGED = 10.0  # a deflation whose distance error grows this much has failed
+_DAMPING_REL = 1e-9  # of the largest diagonal entry of jacᵀ jac: the damped step's shift
+_HELD_MARGIN = 2.0  # a held pair is pushed to this many gaps: once released it has room
+_ACTIVE_SET_STEPS = 60  # 7 at random10k's jammed state
+_RELEASE_ROUNDS = 8  # re-solves of a step without its pulling pairs (at most 4 at random10k)
+_RELEASE_FEW = 0.01  # of the held pairs: so few pulling that the step is not re-solved
 
 
-def _min_norm_step(jac, rhs, lu=None):
-    """The least-norm dx with jac·dx = rhs (jac: m constraints x 3n coordinates).
+def _pair_keys(pairs, n: int) -> np.ndarray:
+    return pairs[:, 0].astype(np.int64) * n + pairs[:, 1]
 
-    Two solvers. LSQR from zero (``lu`` None): ~10³ iterations per step at 10⁴ spheres,
-    and beyond 44 minutes for the deflation at 10⁵. Direct: the damped normal equations
-    (jacᵀ jac + λ I) dx = jacᵀ rhs, λ = _DAMPING_REL · max diag, by a sparse LU (``lu``, a
-    :class:`gem.core.pardiso.Pardiso` that keeps its analysis while the constraints stay
-    the same). Damped, because at 10⁵ spheres the constraints are not independent (the
-    held-apart pairs over-constrain clusters): the undamped Gram system jac jacᵀ y = rhs
-    was singular there and its step threw the packing apart (residual 3·10⁹ after 15
-    minutes), while LSQR handles that by least squares. Rigid and floppy motions get no
-    displacement either way (jacᵀ rhs has none). λ = 10⁻⁹: at random10k's jammed state the
-    deflated centres are 4·10⁻⁹ cm from LSQR's (10⁻¹²: 10⁻⁶ cm, the factor's round-off in
-    the soft directions; 10⁻⁶: 4·10⁻⁶ cm, the damping's bias), with the same 767 held-apart
-    pairs; 6 s against LSQR's 40 s. The solvers differ in the last bits, so the committed
-    packings (up to 10⁴ spheres) stay on LSQR and keep their bytes."""
-    if lu is not None:
-        from scipy.sparse import identity
 
-        normal = jac.T @ jac
-        shift = _DAMPING_REL * normal.diagonal().max()
-        lu.factorize((normal + shift * identity(normal.shape[0], format="csr")).tocsc())
-        return lu.solve(jac.T @ rhs)
+def _pair_jacobian(x, cons):
+    """The distances |xj − xi| of the pairs ``cons`` and their gradient in the 3n
+    coordinates (one row per pair: −nᵢⱼ at sphere i, +nᵢⱼ at j)."""
+    from scipy.sparse import csr_matrix
+
+    d = x[cons[:, 1]] - x[cons[:, 0]]
+    dist = np.linalg.norm(d, axis=1)
+    nrm = d / dist[:, None]
+    rows = np.repeat(np.arange(len(cons)), 6)
+    xyz = np.arange(3)
+    cols = np.concatenate([3 * cons[:, [0]] + xyz, 3 * cons[:, [1]] + xyz], axis=1)
+    vals = np.concatenate([-nrm, nrm], axis=1)
+    return dist, csr_matrix((vals.ravel(), (rows, cols.ravel())), shape=(len(cons), x.size))
+
+
+def _lsqr_step(jac, rhs):
+    """The least-norm dx with jac·dx = rhs, by LSQR from zero (~10³ iterations per step at
+    10⁴ spheres; beyond 44 minutes for a deflation at 10⁵)."""
     from scipy.sparse.linalg import lsqr
 
     return lsqr(jac, rhs, atol=1e-14, btol=1e-14, iter_lim=20 * jac.shape[0])[0]
 
 
-def _deflate(pos, radius, pairs, target, gap, max_iter=20, direct=None):
+def _damped_step(jac, rhs, lu):
+    """(dx, force): the damped least-squares correction (jacᵀ jac + λ I) dx = jacᵀ rhs,
+    λ = _DAMPING_REL · max diag, factorised by ``lu`` (a :class:`gem.core.pardiso.Pardiso`),
+    and the constraints' multipliers force = (rhs − jac dx)/λ, for which dx = jacᵀ force
+    exactly: the push each constraint gives its pair in the step (> 0 apart, < 0 together).
+
+    Damped, because the constraints need not be independent; rigid and floppy motions get
+    no displacement (jacᵀ rhs has none). λ = 10⁻⁹: on random10k's jammed state the deflated
+    centres are then 4·10⁻⁹ cm from LSQR's least-norm ones (10⁻¹²: 10⁻⁶ cm, the factor's
+    round-off in the soft directions; 10⁻⁶: 4·10⁻⁶ cm, the damping's bias). The forces are
+    accurate although the step's residual is small: the factor's round-off lies in the soft
+    directions, which jac maps to almost nothing."""
+    from scipy.sparse import identity
+
+    normal = jac.T @ jac
+    shift = _DAMPING_REL * normal.diagonal().max()
+    lu.factorize((normal + shift * identity(normal.shape[0], format="csr")).tocsc())
+    dx = lu.solve(jac.T @ rhs)
+    return dx, (rhs - jac @ dx) / shift
+
+
+def _pairs_within(x, radius, gap, exclude) -> np.ndarray:
+    """Pairs (i < j) closer than ``gap`` to touching whose keys are not in ``exclude``."""
+    near, _ = contact_pairs(x, radius, gap / (2 * radius.min()))
+    near = near[~np.isin(_pair_keys(near, len(radius)), exclude)]
+    dist = np.linalg.norm(x[near[:, 1]] - x[near[:, 0]], axis=1)
+    return near[dist < radius[near[:, 0]] + radius[near[:, 1]] + gap]
+
+
+def _deflate(pos, radius, pairs, target, gap, max_iter=20, active_set=None):
     """Move the centres so that contact c has overlap target[c], keeping its network.
 
-    Gauss–Newton on the contact distances |xj - xi| = ri + rj - target: each step is
-    the minimum-norm displacement that corrects the distances to first order
-    (:func:`_min_norm_step`), so no rigid motion and no needless change creeps in. The
-    contact network is that of the jammed state; only the overlaps shrink -- uniformly
-    scaled forces of an equilibrated network stay balanced to first order. Pairs that
-    were not in contact must stay apart: any that would come within ``gap`` of touching
-    is held at that gap by an extra distance constraint, and the solve repeated.
-    ``direct``: the step's solver (None: direct from ``_DIRECT_DEFLATION_FROM`` spheres).
-    Returns (positions, number of held-apart pairs, final max distance residual).
+    Gauss–Newton on the contact distances |xj - xi| = ri + rj - target: each step
+    corrects the distances to first order with the least displacement, so no rigid motion
+    and no needless change creeps in. The contact network is that of the jammed state;
+    only the overlaps shrink -- uniformly scaled forces of an equilibrated network stay
+    balanced to first order. Pairs that were not in contact must stay apart: any that
+    comes within ``gap`` of touching is held apart by an extra distance constraint.
+
+    Two ways to hold them (``active_set``; None: the second from ``_ACTIVE_SET_FROM``
+    spheres). Below it (the committed packings): held for good at the gap (an equality),
+    the steps by LSQR, in rounds (converge, add the pairs that came near, repeat).
+    Above it :func:`_deflate_active_set`: held only while the constraint pushes. Equalities
+    for good failed at 10⁵ spheres: by the third round 14 542 of them over-constrained
+    clusters, the steps had no solution, and the error grew from 0.055 to 8.7 cm.
+    Returns (positions, number of pairs held apart at the end, max distance residual).
     """
     from gem.core.pardiso import Pardiso, pardiso_available
 
-    n = len(radius)
-    if direct is None:
-        direct = n >= _DIRECT_DEFLATION_FROM
-    lu = Pardiso() if direct and pardiso_available() else None
+    if active_set is None:
+        active_set = len(radius) >= _ACTIVE_SET_FROM
+    if not active_set:
+        return _deflate_by_rounds(pos, radius, pairs, target, gap, max_iter)
+    if not pardiso_available():
+        raise EngineError("the deflation of a large packing needs PARDISO (pypardiso)")
+    lu = Pardiso(spd=True)  # the damped normal equations: Cholesky, half the LU's time
     try:
-        return _gauss_newton(pos, radius, pairs, target, gap, max_iter, lu)
+        return _deflate_active_set(pos, radius, pairs, target, gap, lu)
     finally:
-        if lu is not None:
-            lu.release()
+        lu.release()
 
 
-def _gauss_newton(pos, radius, pairs, target, gap, max_iter, lu):
-    """:func:`_deflate`'s iteration, its steps by :func:`_min_norm_step` with ``lu``."""
-    from scipy.sparse import csr_matrix
-
+def _deflate_by_rounds(pos, radius, pairs, target, gap, max_iter):
+    """:func:`_deflate` with held pairs as equalities for good, each step by LSQR."""
     n = len(radius)
     x = pos.copy()
     cons = pairs.copy()
     dist_target = radius[pairs[:, 0]] + radius[pairs[:, 1]] - target
     held = 0
     for _outer in range(5):
-        m = len(cons)
-        rows = np.repeat(np.arange(m), 6)
         first = None
         for _ in range(max_iter):
-            d = x[cons[:, 1]] - x[cons[:, 0]]
-            dist = np.linalg.norm(d, axis=1)
+            dist, jac = _pair_jacobian(x, cons)
             g = dist - dist_target
             worst = np.max(np.abs(g))
             if worst < 1e-6 * gap:
@@ -522,18 +556,10 @@ def _gauss_newton(pos, radius, pairs, target, gap, max_iter, lu):
                 # inconsistent constraints (held-apart pairs against contacts): the steps
                 # throw spheres apart; the caller reports it (the residual returned)
                 return x, held, float(worst)
-            nrm = d / dist[:, None]
-            cols = np.concatenate(
-                [3 * cons[:, [0]] + np.arange(3), 3 * cons[:, [1]] + np.arange(3)], axis=1
-            )
-            vals = np.concatenate([-nrm, nrm], axis=1)
-            jac = csr_matrix((vals.ravel(), (rows, cols.ravel())), shape=(m, 3 * n))
-            dx = _min_norm_step(jac, -g, lu)
-            x += dx.reshape(n, 3)
+            x += _lsqr_step(jac, -g).reshape(n, 3)
         # non-contacts that came (nearly) into contact: hold them apart and redo
-        keys_all = cons[:, 0].astype(np.int64) * n + cons[:, 1]
         near, _ = contact_pairs(x, radius, gap / (2 * radius.min()))
-        new = near[~np.isin(near[:, 0].astype(np.int64) * n + near[:, 1], keys_all)]
+        new = near[~np.isin(_pair_keys(near, n), _pair_keys(cons, n))]
         if len(new) == 0:
             break
         held += len(new)
@@ -542,6 +568,54 @@ def _gauss_newton(pos, radius, pairs, target, gap, max_iter, lu):
     d = x[cons[:, 1]] - x[cons[:, 0]]
     resid = float(np.max(np.abs(np.linalg.norm(d, axis=1) - dist_target)))
     return x, held, resid
+
+
+def _deflate_active_set(pos, radius, pairs, target, gap, lu, max_steps=_ACTIVE_SET_STEPS):
+    """:func:`_deflate` with the held-apart pairs as inequalities, by an active set.
+
+    Before each step every non-contact that came within ``gap`` of touching joins the
+    held set. The step is :func:`_damped_step` on the contacts and the held pairs (a held
+    pair pushed to ``_HELD_MARGIN`` gaps), re-solved without the held pairs whose
+    multiplier pulls (the constraint would hold together a pair the step parts) until
+    none does: the step of the inequalities, not of equalities. Converged when every
+    distance is met to 10⁻⁶ gap and no free pair is within the gap, so every non-contact
+    ends at least ``gap`` from touching. On random10k's jammed state: 7 steps, 22
+    factorisations, 44 pairs held at the end (equalities for good: 767).
+    """
+    n = len(radius)
+    x = pos.copy()
+    n_contacts = len(pairs)
+    contact_target = radius[pairs[:, 0]] + radius[pairs[:, 1]] - target
+    contact_keys = _pair_keys(pairs, n)
+    held = np.zeros((0, 2), dtype=pairs.dtype)
+    first = None
+    for step in range(max_steps + 1):
+        new = _pairs_within(x, radius, gap, np.concatenate([contact_keys, _pair_keys(held, n)]))
+        held = np.concatenate([held, new])
+        jac, g = _held_residual(x, radius, pairs, held, contact_target, gap)
+        worst = float(np.max(np.abs(g)))
+        if worst < 1e-6 * gap and len(new) == 0:
+            break
+        first = worst if first is None else first
+        if worst > _DIVERGED * first or step == max_steps:
+            break  # the caller reports the residual (diverged: the steps threw spheres apart)
+        for _release in range(_RELEASE_ROUNDS):
+            dx, force = _damped_step(jac, -g, lu)
+            pulls = force[n_contacts:] < 0
+            if pulls.sum() <= _RELEASE_FEW * len(held):
+                break  # a handful pulls: not worth a factorisation (released after the step)
+            held = held[~pulls]
+            jac, g = _held_residual(x, radius, pairs, held, contact_target, gap)
+        x += dx.reshape(n, 3)
+        held = held[force[n_contacts:] >= 0]
+    return x, len(held), worst
+
+
+def _held_residual(x, radius, pairs, held, contact_target, gap):
+    """The distance Jacobian and the residuals of the contacts and the held pairs."""
+    held_target = radius[held[:, 0]] + radius[held[:, 1]] + _HELD_MARGIN * gap
+    dist, jac = _pair_jacobian(x, np.concatenate([pairs, held]))
+    return jac, dist - np.concatenate([contact_target, held_target])
 
 
 def _porosity_in_hull(pos, radius, hull_pts, n_grid=48):
@@ -922,11 +996,11 @@ def generate_large(
         raise EngineError(
             f"pack random --n {n}: the deflation did not converge (contact distances off by "
             f"up to {resid:.3g} cm after {time.perf_counter() - t2:.0f} s, {n_held} pairs held "
-            f"apart; tolerance {0.1 * target:.3g} cm): the held-apart pairs made the distance "
-            "constraints inconsistent (docs/decisions.md §11)"
+            f"apart; tolerance {0.1 * target:.3g} cm): contacts and held-apart pairs could not "
+            "be met together (docs/decisions.md §11)"
         )
-    # the shell stays the one decided on the jammed state: deflation moves spheres by up
-    # to the jamming overlaps (~1e-2 d; stats["deflation_max_move"]), and re-deciding it
+    # the shell stays the one decided on the jammed state: deflation moves spheres by
+    # ~1e-2 d at 1e4 and 0.1 d at 1e5 (stats["deflation_max_move"]), and re-deciding it
     # on the final geometry turned uncaged wall spheres internal (a cascade of removals).
     move = float(np.max(np.abs(x - x_before)))
     # spheres that deflation brought within d_min of the box join the shell (prescribed:

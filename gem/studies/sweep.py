@@ -25,8 +25,8 @@ the scene TOML files and the packing CSV files they reference, the output direct
 (``-o DIR``: run directories, ``cache/``, summaries), and for ``make verify`` /
 extremes their work directory (``--rundir``; the default temporary directory is local
 to the submitting machine, so pass a shared one). Every worker needs the same
-gem-workbench version installed (the cache key holds the engine version, not the
-workbench's source) and the engines it is asked to run (``yade``, ``liggghts`` on its
+gem-workbench source installed (GEM's engine version, part of the cache key, carries a
+digest of it) and the engines it is asked to run (``yade``, ``liggghts`` on its
 ``PATH``). Nothing else is shared: tasks exchange only small summaries with the
 scheduler, never run data.
 
@@ -44,8 +44,8 @@ that fails deterministically is reported once.
 Cache
 -----
 With ``cache_dir`` a point whose key — a hash of the resolved scene (time limits
-excluded), the packing file's bytes, the engine, the engine version and how wall time is
-measured (:data:`TIMING`) — has an entry
+excluded), the packing file's bytes, the engine, the engine version (GEM's: the release
+and a digest of the source) and how wall time is measured (:data:`TIMING`) — has an entry
 ``cache_dir/KEY.json`` is not run again (only successful runs are cached; a point that
 asks for a run directory is re-run when that directory is gone).
 
