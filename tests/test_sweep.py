@@ -354,3 +354,18 @@ def test_gem_cache_key_follows_the_source(tmp_path, cage):
     assert source_digest(a) != source_digest(b)
     scene = load_scene(cage)
     assert cache_key(scene, "gem", "v (source aaa)") != cache_key(scene, "gem", "v (source bbb)")
+
+
+def test_alone_runs_the_points_one_at_a_time_on_one_worker(cage):
+    """``alone=True`` (the tradeoff's timed GEM points) on a LocalCluster of 2 one-thread
+    workers: every point completes, and all on the same worker process, so no two ran at
+    the same time."""
+    points = [
+        sweep.Point(str(cage), (f"loading.increment={inc}",), "gem", None)
+        for inc in (0.05, 0.1, 0.2, 0.4)
+    ]
+    with sweep.client_for(2, None) as client:
+        assert len(client.scheduler_info()["workers"]) == 2
+        recs = sweep.run_points(points, client=client, alone=True)
+    assert all(r["status"] == "ok" for r in recs)
+    assert len({r["worker_pid"] for r in recs}) == 1

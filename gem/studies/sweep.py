@@ -343,12 +343,15 @@ def run_points(
     inspect=None,
     progress: bool | None = None,
     on_done=None,
+    alone: bool = False,
 ) -> list[dict]:
     """Run every point as a Dask task; returns the summaries in the order of ``points``.
 
     Points are started in the order given (put the longest first). ``on_done(point,
     summary)`` is called on the submitting side as each task completes. A point whose
-    task could not complete (its workers kept dying) gets a failed summary."""
+    task could not complete (its workers kept dying) gets a failed summary. ``alone``:
+    one point at a time, on one worker (one thread), so that a wall time is not taken
+    while another task shares the machine (the cluster's other workers stay idle)."""
     points = list(points)
     if not points:
         return []
@@ -361,12 +364,20 @@ def run_points(
                 inspect=inspect,
                 progress=progress,
                 on_done=on_done,
+                alone=alone,
             )
     from distributed import as_completed
 
     cache = str(Path(cache_dir).resolve()) if cache_dir else None
+    pin = {}
+    if alone:  # one thread on one worker: its tasks run one after another
+        workers = client.scheduler_info()["workers"]
+        address = min(workers, key=lambda a: (workers[a].get("nthreads", 1), a))
+        pin = {"workers": [address], "allow_other_workers": False}
     futures = [
-        client.submit(run_point, _absolute(p), cache, inspect, pure=False, priority=len(points) - i)
+        client.submit(
+            run_point, _absolute(p), cache, inspect, pure=False, priority=len(points) - i, **pin
+        )
         for i, p in enumerate(points)
     ]
     index = {f.key: i for i, f in enumerate(futures)}

@@ -130,6 +130,22 @@ def reference_setting(scene, factor: int = REFERENCE_FACTOR, knob="reference") -
     )
 
 
+def run_timed(pts, settings, client, cache) -> list[dict]:
+    """The points' summaries, GEM's timed settings first and alone (one at a time, nothing
+    beside them: a DEM run on the other core made GEM's wall times 2–3× its times alone),
+    then the reference and the DEM settings on every worker."""
+    from gem.studies.sweep import run_points
+
+    timed = [i for i, s in enumerate(settings) if s.engine == "gem" and s.knob != "reference"]
+    rest = [i for i in range(len(pts)) if i not in set(timed)]
+    out = [None] * len(pts)
+    for idx, alone in ((timed, True), (rest, False)):
+        got = run_points([pts[i] for i in idx], client=client, cache_dir=cache, alone=alone)
+        for i, r in zip(idx, got):
+            out[i] = r
+    return out
+
+
 def points(scene_path, base_overrides, settings, repeats: int) -> list:
     """One sweep point per setting (GEM settings timed ``repeats`` times, the reference
     and DEM runs once); no run directory is kept (the summary holds the stages)."""
@@ -319,7 +335,7 @@ SCENE_SET = [
 def main(argv=None) -> int:
     from gem.report.markdown import md_table
     from gem.core.scene import load_scene
-    from gem.studies.sweep import client_for, failures, run_points
+    from gem.studies.sweep import client_for, failures
 
     ap = argparse.ArgumentParser(prog="gemwb tradeoff")
     ap.add_argument(
@@ -355,8 +371,7 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             pts = points(path, base, todo, args.repeats)
             recs = [
-                with_setting(r, s)
-                for s, r in zip(todo, run_points(pts, client=client, cache_dir=cache))
+                with_setting(r, s) for s, r in zip(todo, run_timed(pts, todo, client, cache))
             ]
             for s, r in zip(todo, recs):
                 versions.setdefault(s.engine, r.get("version", "?"))
