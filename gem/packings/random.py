@@ -481,9 +481,10 @@ def _damped_step(jac, rhs, lu):
     exactly: the push each constraint gives its pair in the step (> 0 apart, < 0 together).
 
     Damped, because the constraints need not be independent; rigid and floppy motions get
-    no displacement (jacᵀ rhs has none). λ = 10⁻⁹: on random10k's jammed state the deflated
-    centres are then 4·10⁻⁹ cm from LSQR's least-norm ones (10⁻¹²: 10⁻⁶ cm, the factor's
-    round-off in the soft directions; 10⁻⁶: 4·10⁻⁶ cm, the damping's bias). The forces are
+    no displacement (jacᵀ rhs has none). λ = 10⁻⁹ was chosen with the held pairs as
+    equalities on random10k's jammed state: the centres then came 4·10⁻⁹ cm from LSQR's
+    least-norm ones (10⁻¹²: 10⁻⁶ cm, the factor's round-off in the soft directions; 10⁻⁶:
+    4·10⁻⁶ cm, the damping's bias). The forces are
     accurate although the step's residual is small: the factor's round-off lies in the soft
     directions, which jac maps to almost nothing."""
     from scipy.sparse import identity

@@ -9,8 +9,8 @@ Sizes (N ≈ 10², 10³, 10⁴, 10⁵), two families:
   (random10k's scene on a packing that ``--generate`` makes with ``gemwb pack random
   --n 100000 --seed 1`` into ``reports/bench/cache/``, before the budget's clock starts,
   and later benches reuse; without it and without a cached packing the case is skipped.
-  At present it fails at 10⁵: the deflation's third round, about half an hour in, meets
-  inconsistent constraints and the generator exits 1, docs/decisions.md §11);
+  The generation takes about GENTIME on this machine, mostly the jamming DEM and the
+  deflation, docs/decisions.md §11);
 - ``fcc``: FCC blocks of n = 3, 6, 13, 29 cells (172, 1099, 9842, 102 690 spheres;
   :func:`gem.packings.lattice.fcc_block`, fcc14's contact law, small-displacement
   geometry). Their answer is exact: the affine field, so before slip the lateral-to-axial
@@ -540,8 +540,8 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--generate",
         action="store_true",
-        help="generate random100k's packing first if it is not cached (long; its "
-        "deflation fails at 10^5 at present: docs/decisions.md §11)",
+        help="generate random100k's packing first if it is not cached (about GENTIME; "
+        "docs/decisions.md §11)",
     )
     args = ap.parse_args(argv)
     cases = {c.label: c for c in CASES}
@@ -598,8 +598,7 @@ def main(argv=None) -> int:
                         engine,
                         "skipped",
                         "packing not generated: run with --generate (gemwb pack random "
-                        "--n 100000; at present its deflation fails at 10^5, "
-                        "docs/decisions.md §11)",
+                        "--n 100000 --seed 1, about GENTIME; cached in reports/bench/cache)",
                     )
                 )
                 continue
