@@ -597,8 +597,12 @@ def _deflate_active_set(pos, radius, pairs, target, gap, lu, max_steps=_ACTIVE_S
         worst = float(np.max(np.abs(g)))
         if worst < 1e-6 * gap and len(new) == 0:
             break
-        first = worst if first is None else first
-        if worst > _DIVERGED * first or step == max_steps:
+        # diverging: judged on the contacts alone, since pairs that have just run into each
+        # other join the held set with their whole overlap (at 10⁵ spheres, after the first
+        # step, 14 times the contacts' error, while that fell)
+        contacts_off = float(np.max(np.abs(g[:n_contacts])))
+        first = contacts_off if first is None else first
+        if contacts_off > _DIVERGED * first or step == max_steps:
             break  # the caller reports the residual (diverged: the steps threw spheres apart)
         for _release in range(_RELEASE_ROUNDS):
             dx, force = _damped_step(jac, -g, lu)
