@@ -9,7 +9,7 @@ Sizes (N ≈ 10², 10³, 10⁴, 10⁵), two families:
   (random10k's scene on a packing that ``--generate`` makes with ``gemwb pack random
   --n 100000 --seed 1`` into ``reports/bench/cache/``, before the budget's clock starts,
   and later benches reuse; without it and without a cached packing the case is skipped.
-  The generation takes about GENTIME on this machine, mostly the jamming DEM and the
+  The generation takes about 42 minutes on this machine, mostly the jamming DEM and the
   deflation, docs/decisions.md §11);
 - ``fcc``: FCC blocks of n = 3, 6, 13, 29 cells (172, 1099, 9842, 102 690 spheres;
   :func:`gem.packings.lattice.fcc_block`, fcc14's contact law, small-displacement
@@ -540,7 +540,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--generate",
         action="store_true",
-        help="generate random100k's packing first if it is not cached (about GENTIME; "
+        help="generate random100k's packing first if it is not cached (about 42 min; "
         "docs/decisions.md §11)",
     )
     args = ap.parse_args(argv)
@@ -598,7 +598,7 @@ def main(argv=None) -> int:
                         engine,
                         "skipped",
                         "packing not generated: run with --generate (gemwb pack random "
-                        "--n 100000 --seed 1, about GENTIME; cached in reports/bench/cache)",
+                        "--n 100000 --seed 1, about 42 min; cached in reports/bench/cache)",
                     )
                 )
                 continue
