@@ -161,7 +161,8 @@ def test_cli_needs_n(capsys):
 
 
 def _clearances(x, radius, pairs):
-    """(max |overlap - its target| over the contacts, least gap over the non-contacts)."""
+    """(the overlaps of the contacts ``pairs``, in their sorted order; the least gap of the
+    non-contacts)."""
     n = len(radius)
     near, ov = contact_pairs(x, radius, 1e-2)
     contact = np.isin(rp._pair_keys(near, n), rp._pair_keys(pairs, n))
@@ -171,7 +172,7 @@ def _clearances(x, radius, pairs):
 @pytest.mark.skipif(not rp_pardiso(), reason="PARDISO (pypardiso) not installed")
 def test_deflation_methods_meet_the_same_constraints():
     """The deflation holds non-contacts apart two ways: equalities for good, by LSQR
-    (below _ACTIVE_SET_FROM spheres), or an active set by a damped sparse LU (above).
+    (below _ACTIVE_SET_FROM spheres), or an active set by a damped sparse Cholesky (above).
     Problem: random1k's centres moved by uniform noise of 2e-3 cm, deflated back to its own
     contact overlaps with gap = 1e-5 r. Both must meet every contact's overlap to
     round-off (1e-13 cm) and end every non-contact at least the gap from touching (less

@@ -443,7 +443,7 @@ _DIVERGED = 10.0  # a deflation whose distance error grows this much has failed
 _DAMPING_REL = 1e-9  # of the largest diagonal entry of jacᵀ jac: the damped step's shift
 _HELD_MARGIN = 2.0  # a held pair is pushed to this many gaps: once released it has room
 _ACTIVE_SET_STEPS = 60  # 7 at random10k's jammed state
-_RELEASE_ROUNDS = 8  # re-solves of a step without its pulling pairs (at most 4 at random10k)
+_RELEASE_ROUNDS = 8  # solves of one step, each without the last one's pulling pairs (≤ 5 seen)
 _RELEASE_FEW = 0.01  # of the held pairs: so few pulling that the step is not re-solved
 
 
@@ -484,14 +484,14 @@ def _damped_step(jac, rhs, lu):
     no displacement (jacᵀ rhs has none). λ = 10⁻⁹ was chosen with the held pairs as
     equalities on random10k's jammed state: the centres then came 4·10⁻⁹ cm from LSQR's
     least-norm ones (10⁻¹²: 10⁻⁶ cm, the factor's round-off in the soft directions; 10⁻⁶:
-    4·10⁻⁶ cm, the damping's bias). The forces are
-    accurate although the step's residual is small: the factor's round-off lies in the soft
-    directions, which jac maps to almost nothing."""
+    4·10⁻⁶ cm, the damping's bias). The forces are accurate although the step's residual
+    is small: the factor's round-off lies in the soft directions, which jac maps to almost
+    nothing."""
     from scipy.sparse import identity
 
     normal = jac.T @ jac
     shift = _DAMPING_REL * normal.diagonal().max()
-    lu.factorize((normal + shift * identity(normal.shape[0], format="csr")).tocsc())
+    lu.factorize(normal + shift * identity(normal.shape[0], format="csr"))  # converts once
     dx = lu.solve(jac.T @ rhs)
     return dx, (rhs - jac @ dx) / shift
 
@@ -578,10 +578,11 @@ def _deflate_active_set(pos, radius, pairs, target, gap, lu, max_steps=_ACTIVE_S
     held set. The step is :func:`_damped_step` on the contacts and the held pairs (a held
     pair pushed to ``_HELD_MARGIN`` gaps), re-solved without the held pairs whose
     multiplier pulls (the constraint would hold together a pair the step parts) until
-    none does: the step of the inequalities, not of equalities. Converged when every
-    distance is met to 10⁻⁶ gap and no free pair is within the gap, so every non-contact
-    ends at least ``gap`` from touching. On random10k's jammed state: 7 steps, 22
-    factorisations, 44 pairs held at the end (equalities for good: 767).
+    at most ``_RELEASE_FEW`` of them pull: the step of the inequalities, not of
+    equalities. Converged when every distance is met to 10⁻⁶ gap and no free pair is
+    within the gap, so every non-contact ends at least ``gap`` from touching. On
+    random10k's jammed state: 19 factorisations, 43 pairs held at the end (equalities for
+    good: 767); at 10⁵ spheres 44 factorisations, 171 held.
     """
     n = len(radius)
     x = pos.copy()
@@ -604,11 +605,13 @@ def _deflate_active_set(pos, radius, pairs, target, gap, lu, max_steps=_ACTIVE_S
         first = contacts_off if first is None else first
         if contacts_off > _DIVERGED * first or step == max_steps:
             break  # the caller reports the residual (diverged: the steps threw spheres apart)
-        for _release in range(_RELEASE_ROUNDS):
+        for release in range(_RELEASE_ROUNDS):
             dx, force = _damped_step(jac, -g, lu)
             pulls = force[n_contacts:] < 0
-            if pulls.sum() <= _RELEASE_FEW * len(held):
-                break  # a handful pulls: not worth a factorisation (released after the step)
+            # a handful pulls: not worth a factorisation (released after the step); the
+            # last round's step is taken as it is, so force stays aligned with held
+            if pulls.sum() <= _RELEASE_FEW * len(held) or release == _RELEASE_ROUNDS - 1:
+                break
             held = held[~pulls]
             jac, g = _held_residual(x, radius, pairs, held, contact_target, gap)
         x += dx.reshape(n, 3)

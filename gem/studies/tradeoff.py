@@ -130,14 +130,19 @@ def reference_setting(scene, factor: int = REFERENCE_FACTOR, knob="reference") -
     )
 
 
+def is_timed(setting: Setting) -> bool:
+    """GEM's settings other than the reference: timed over repeats, and alone."""
+    return setting.engine == "gem" and setting.knob != "reference"
+
+
 def run_timed(pts, settings, client, cache) -> list[dict]:
     """The points' summaries, GEM's timed settings first and alone (one at a time, nothing
     beside them: a DEM run on the other core made GEM's wall times 2–3× its times alone),
     then the reference and the DEM settings on every worker."""
     from gem.studies.sweep import run_points
 
-    timed = [i for i, s in enumerate(settings) if s.engine == "gem" and s.knob != "reference"]
-    rest = [i for i in range(len(pts)) if i not in set(timed)]
+    timed = [i for i, s in enumerate(settings) if is_timed(s)]
+    rest = sorted(set(range(len(pts))) - set(timed))
     out = [None] * len(pts)
     for idx, alone in ((timed, True), (rest, False)):
         got = run_points([pts[i] for i in idx], client=client, cache_dir=cache, alone=alone)
@@ -157,7 +162,7 @@ def points(scene_path, base_overrides, settings, repeats: int) -> list:
             tuple(base_overrides) + tuple(s.overrides),
             s.engine,
             None,
-            repeats if s.engine == "gem" and s.knob != "reference" else 1,
+            repeats if is_timed(s) else 1,
         )
         for s in settings
     ]
