@@ -173,3 +173,43 @@ def test_newton_gives_up_on_a_residual_that_cycles_not_on_slow_progress():
     slow = [0.9 ** (k // 3) for k in range(60)]
     assert not any(newton.stalled(slow[:k], window) for k in range(1, 61))
     assert not newton.stalled([1.0] * 40, 0)  # window 0: off
+
+
+class _Valley:
+    """A residual along one step: |1 − α| + 3·[α > 2^-8] — a full step that overshoots,
+    and a decrease only for α ≤ 2^-8 (as near a peak, where the tangent is nearly
+    singular). Counts its evaluations."""
+
+    def __init__(self, last: int = 8):
+        self.last, self.calls = last, 0
+
+    def evaluate(self, z):
+        self.calls += 1
+        alpha = float(z[0])
+        state = type("S", (), {})()
+        state.norm = abs(1.0 - alpha) + (3.0 if alpha > 0.5**self.last else 0.0)
+        return state
+
+
+def test_backtracking_resumes_near_the_last_search_and_still_tries_the_full_step():
+    """``newton.backtrack`` on the valley above, from r = 1: walking down from the full
+    step finds α = 2^-8 in 9 evaluations; resumed from the last search's 8 halvings it
+    finds the same α in 3 (the full step, 2^-7, 2^-8); a full step that decreases is taken
+    at once whatever the last search needed; with no decrease anywhere the step is
+    2^-fallback_halvings, as before."""
+    settings = newton.NewtonSettings(tolerance=1e-10, max_iterations=10)
+    z, dz = np.zeros(1), np.ones(1)
+    walk = _Valley()
+    alpha, _, k = newton.backtrack(walk, z, dz, 1.0, settings)
+    assert (alpha, k, walk.calls) == (0.5**8, 8, 9)
+    resumed = _Valley()
+    alpha, _, k = newton.backtrack(resumed, z, dz, 1.0, settings, resume=k)
+    assert (alpha, k, resumed.calls) == (0.5**8, 8, 3)
+    smooth = _Valley(last=0)
+    alpha, _, k = newton.backtrack(smooth, z, 0.5 * dz, 1.0, settings, resume=8)
+    assert (alpha, k, smooth.calls) == (1.0, 0, 1)
+    for resume in (0, 12):
+        nowhere = _Valley()
+        alpha, state, k = newton.backtrack(nowhere, z, dz, 0.5, settings, resume=resume)
+        assert (alpha, k) == (0.5**settings.fallback_halvings, settings.fallback_halvings)
+        assert state.norm == pytest.approx(1.0 - alpha + 3.0)

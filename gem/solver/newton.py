@@ -103,6 +103,37 @@ def stalled(history: list, window: int) -> bool:
     return min(history[-window:]) >= 0.9 * min(history[:-window])
 
 
+def backtrack(problem, z, dz, r: float, settings: NewtonSettings, resume: int = 0):
+    """Backtracking along the Newton step dz from z (residual norm r): contacts opening and
+    slips starting make the residual non-smooth, and a full step can overshoot into another
+    stick/slip state and cycle there. Try the full step, then halve it until the residual
+    decreases (α = 2^-k, k < line_search_halvings). ``resume``: the halvings the last search
+    of this solve needed; after a failed full step the search resumes one halving above
+    it instead of walking down from 1/2 again. Why: near a peak the tangent is nearly
+    singular and every step of a failing solve needs 6–11 halvings (fcc14 μσ = −1: 91 % of
+    a run's residual evaluations went to the last stage's failing solves); the full step
+    is still tried first, so a search that needs none (every converged solve of the
+    shipped scenes' paths) is unchanged.
+
+    No decrease anywhere: the step is 2^-fallback_halvings of dz all the same (a nearly
+    zero step would stall Newton; this one may cross a status change and recover, or run
+    away — a strain jump, which the problem's stop_reason reports). Returns (α, the state
+    at z + α dz, k)."""
+    k, fallback = 0, None
+    while k < settings.line_search_halvings:
+        alpha = 0.5**k
+        trial = problem.evaluate(z + alpha * dz)
+        if trial.norm < r:
+            return alpha, trial, k
+        if k == settings.fallback_halvings:
+            fallback = (alpha, trial)
+        k = max(k + 1, resume - 1) if k == 0 else k + 1
+    if fallback is None:  # resumed below it: evaluate the fallback point itself
+        alpha = 0.5**settings.fallback_halvings
+        fallback = (alpha, problem.evaluate(z + alpha * dz))
+    return fallback[0], fallback[1], settings.fallback_halvings
+
+
 def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonResult:
     z = np.array(z0, float)
     state = problem.evaluate(z)
@@ -110,6 +141,7 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
     history = []
     it = 0
     modified_failed = False
+    halvings = 0  # of the last line search's accepted step
     while True:
         r = state.norm
         history.append(float(r))
@@ -184,23 +216,7 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
         dz = problem.limit_step(z, dz)
         if first is None:
             first = dz.copy()
-        # Backtracking: contacts opening and slips starting make the residual non-smooth; a
-        # full step can overshoot into another stick/slip state and cycle there. Halve the
-        # step until the residual decreases (up to line_search_halvings times); keep the
-        # last point tried.
-        alpha, fallback = 1.0, None
-        for k in range(settings.line_search_halvings):
-            trial = problem.evaluate(z + alpha * dz)
-            if trial.norm < r:
-                break
-            if k == settings.fallback_halvings:
-                fallback = (alpha, trial)
-            alpha *= 0.5
-        else:
-            # no decrease anywhere along the step: move by 2^-fallback_halvings of it all the
-            # same (a nearly zero step would stall Newton; this one may cross a status change
-            # and recover, or run away — a strain jump, which stop_reason reports)
-            alpha, trial = fallback or (alpha, trial)
+        alpha, trial, halvings = backtrack(problem, z, dz, r, settings, halvings)
         z = z + alpha * dz
         state = trial
         it += 1
