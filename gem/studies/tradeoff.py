@@ -6,10 +6,11 @@ that it is converged: GEM at increment/4 must differ from it far less than the s
 error reported), then one-at-a-time sweeps around each engine's defaults —
 GEM: stress increment ×4 … ×1/8, Newton tolerance 1e-4 … 1e-12, small vs updated geometry;
 YADE / LIGGGHTS: damping, timestep factor, settling (unbalanced-force) tolerance, servo
-gain, density scaling. Each run's error against the reference — γoct and εv at the run's
-own shear stages, the reference interpolated there in target σz (exact at common stages),
-RMS and max relative to the reference's max; the stress ratio of the first
-slip; the end of path — and its cost (wall time, median of repeats; steps/iterations).
+gain, density scaling; every engine: the consolidation increment ×4. Each run's error
+against the reference — γoct and εv at the run's own shear stages, the reference
+interpolated there in target σz (exact at common stages), RMS and max relative to the
+reference's max; the stress ratio of the first slip; the end of path — and its cost
+(wall time, median of repeats; steps/iterations).
 
 Every setting is one task of the Dask sweep layer (gem.studies.sweep: a LocalCluster of
 ``--workers`` processes, or ``--scheduler ADDRESS``); results are cached by a hash of
@@ -50,6 +51,7 @@ def _fmt(v):
 def sweeps(scene, engines) -> list[Setting]:
     inc = scene.data["loading"]["increment"]
     max_st = scene.data["loading"]["max_stages"]
+    consolidation = f"loading.iso_increment={scene.data['loading']['iso_increment'] * 4.0!r}"
     out = []
     if "gem" in engines:
         for f in (4.0, 2.0, 1.0, 0.5, 0.25, 0.125):
@@ -86,7 +88,24 @@ def sweeps(scene, engines) -> list[Setting]:
                 ),
             )
         )
+        out.append(
+            Setting(
+                "gem",
+                "increment, iso_increment, path_tolerance",
+                "×4, ×4, 0",
+                (
+                    f"loading.increment={inc * 4.0!r}",
+                    f"loading.max_stages={max(1, int(round(max_st / 4.0)))}",
+                    consolidation,
+                    "gem.path_tolerance=0.0",
+                ),
+            )
+        )
         out.append(Setting("gem", "geometry", "small", ("gem.geometry=small",)))
+    for e in engines:
+        # consolidation in a quarter of the stages, for every engine: fcc14 is 84
+        # consolidation stages and 42-100 shear stages, the same in every other setting
+        out.append(Setting(e, "iso_increment", "×4", (consolidation,)))
     for e in [e for e in engines if e != "gem"]:
         d = scene.data[e]
         out.append(Setting(e, "default", "default", ()))
