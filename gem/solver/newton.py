@@ -113,7 +113,7 @@ def backtrack(problem, z, dz, r: float, settings: NewtonSettings, resume: int = 
     singular and every step of a failing solve needs 6–11 halvings (fcc14 μσ = −1: 91 % of
     a run's residual evaluations went to the last stage's failing solves); the full step
     is still tried first, so a search that needs none (every converged solve of the
-    shipped scenes' paths) is unchanged.
+    `make verify` paths) is unchanged.
 
     No decrease anywhere: the step is 2^-fallback_halvings of dz all the same (a nearly
     zero step would stall Newton; this one may cross a status change and recover, or run
