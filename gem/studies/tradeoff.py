@@ -51,21 +51,18 @@ def _fmt(v):
 def sweeps(scene, engines) -> list[Setting]:
     inc = scene.data["loading"]["increment"]
     max_st = scene.data["loading"]["max_stages"]
+
+    def shear_increment(f):  # the shear increment ×f, over as much of the path
+        return (
+            f"loading.increment={inc * f!r}",
+            f"loading.max_stages={max(1, int(round(max_st / f)))}",
+        )
+
     consolidation = f"loading.iso_increment={scene.data['loading']['iso_increment'] * 4.0!r}"
     out = []
     if "gem" in engines:
         for f in (4.0, 2.0, 1.0, 0.5, 0.25, 0.125):
-            out.append(
-                Setting(
-                    "gem",
-                    "increment",
-                    f"×{f:g}",
-                    (
-                        f"loading.increment={inc * f!r}",
-                        f"loading.max_stages={max(1, int(round(max_st / f)))}",
-                    ),
-                )
-            )
+            out.append(Setting("gem", "increment", f"×{f:g}", shear_increment(f)))
         for tol in (1e-4, 1e-6, 1e-8, 1e-12):
             out.append(Setting("gem", "tolerance", f"{tol:g}", (f"gem.tolerance={tol!r}",)))
         for turn in PATH_TOLERANCES:
@@ -76,29 +73,16 @@ def sweeps(scene, engines) -> list[Setting]:
                     )
                 )
         # the coarsest increment without sub-steps: the cheapest GEM run there is
+        whole = ("gem.path_tolerance=0.0",)
         out.append(
-            Setting(
-                "gem",
-                "increment, path_tolerance",
-                "×4, 0",
-                (
-                    f"loading.increment={inc * 4.0!r}",
-                    f"loading.max_stages={max(1, int(round(max_st / 4.0)))}",
-                    "gem.path_tolerance=0.0",
-                ),
-            )
+            Setting("gem", "increment, path_tolerance", "×4, 0", shear_increment(4.0) + whole)
         )
         out.append(
             Setting(
                 "gem",
                 "increment, iso_increment, path_tolerance",
                 "×4, ×4, 0",
-                (
-                    f"loading.increment={inc * 4.0!r}",
-                    f"loading.max_stages={max(1, int(round(max_st / 4.0)))}",
-                    consolidation,
-                    "gem.path_tolerance=0.0",
-                ),
+                shear_increment(4.0) + (consolidation,) + whole,
             )
         )
         out.append(Setting("gem", "geometry", "small", ("gem.geometry=small",)))
