@@ -2,7 +2,8 @@
 
 - fcc14 (docs/decisions.md §1): 8 corner + 6 face spheres of diameter d in a cube of edge d√2;
   exactly 36 touching pairs — 24 corner–face and 12 face–face — at distance d (to 1e-15·d);
-- write/read is repr-exact; ``gemwb pack`` reproduces the committed packings byte for byte;
+- write/read is repr-exact; ``gemwb pack`` reproduces the committed packings (byte for byte
+  with the BLAS kernels they were made with, else to 1e-12 d: conftest.assert_regenerates);
 - bad packings are refused naming file and value: coincident centres, zero radius, gross
   overlap, wrong roles; an internal sphere with fewer than 4 contacts is a rattler.
 """
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from conftest import ROOT
+from conftest import ROOT, assert_regenerates
 from gem.core.errors import BadInput
 from gem.core.packing import (
     Packing,
@@ -72,7 +73,7 @@ def test_generator_reproduces_committed_packing(tmp_path, kind, args):
         text=True,
     )
     assert r.returncode == 0, r.stderr
-    assert out.read_bytes() == committed.read_bytes()
+    assert_regenerates(out, committed)
 
 
 def test_fcc14_diameter_option(tmp_path):

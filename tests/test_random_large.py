@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from conftest import ROOT
+from conftest import ROOT, assert_regenerates
 from gem.core.packing import contact_pairs, find_rattlers, read_packing
 from gem.packings import random as rp
 
@@ -140,7 +140,8 @@ def test_committed_packings(name):
 
 @pytest.mark.slow
 def test_cli_reproduces_random1k(tmp_path):
-    """gemwb pack random --n 1000 --seed 1 reproduces the committed random1k.csv."""
+    """gemwb pack random --n 1000 --seed 1 reproduces the committed random1k.csv
+    (conftest.assert_regenerates)."""
     committed = PACKINGS / "random1k.csv"
     out = tmp_path / "r.csv"
     r = subprocess.run(
@@ -149,7 +150,7 @@ def test_cli_reproduces_random1k(tmp_path):
         text=True,
     )
     assert r.returncode == 0, r.stderr
-    assert out.read_bytes() == committed.read_bytes()
+    assert_regenerates(out, committed)
 
 
 def test_cli_needs_n(capsys):
