@@ -87,7 +87,8 @@ def love_weber_stress(forces, branches, volume: float) -> np.ndarray:
 
 
 def symmetric_part(sigma):
-    return 0.5 * (sigma + sigma.T)
+    """The symmetric part of a tensor, or of each of a stack of them (..., 3, 3)."""
+    return 0.5 * (sigma + np.swapaxes(sigma, -1, -2))
 
 
 def stress_asymmetry(sigma) -> float:

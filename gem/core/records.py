@@ -195,6 +195,81 @@ def sliding_keys(contacts) -> set:
     )
 
 
+def stage_stress(contacts, volume: float) -> np.ndarray:
+    """The full 3×3 Love–Weber stress of one stage's contact table or
+    :func:`contact_columns` dict."""
+    column = lambda *k: np.column_stack([np.asarray(contacts[c], float) for c in k])  # noqa: E731
+    return measures.love_weber_stress(column("fx", "fy", "fz"), column("lx", "ly", "lz"), volume)
+
+
+def stage_columns(
+    *,
+    stage,
+    phase,
+    targets,
+    sigma,
+    strain,
+    volume,
+    n_contacts,
+    n_sliding,
+    n_slip_onsets,
+    converged,
+    effort_name: str,
+    effort,
+    residual,
+    wall_s,
+) -> dict:
+    """The stages.csv columns (:data:`STAGE_COLUMNS`, in order) of k stages at once, from
+    their stress tensors ``sigma`` (k, 3, 3), strains (k, 3), targets (k, 3) and per-stage
+    counts: the invariants are evaluated once over the whole path (an engine that records
+    hundreds of stages spent more on them, stage by stage, than on ten-sphere solves)."""
+    sigma = np.asarray(sigma, float).reshape(-1, 3, 3)
+    targets = np.asarray(targets, float).reshape(-1, 3)
+    strain = np.asarray(strain, float).reshape(-1, 3)
+    sym = measures.symmetric_part(sigma)
+    sx, sy, sz = sym[:, 0, 0], sym[:, 1, 1], sym[:, 2, 2]
+    sxy, syz, szx = sym[:, 0, 1], sym[:, 1, 2], sym[:, 2, 0]
+    ex, ey, ez = strain[:, 0], strain[:, 1], strain[:, 2]
+    p = measures.mean_stress(sx, sy, sz)
+    loaded = p > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = measures.stress_ratio(sx, sy, sz, sxy, syz, szx)
+    k = len(sigma)
+    ints = lambda v: np.broadcast_to(np.asarray(v, int), (k,)).copy()  # noqa: E731
+    floats = lambda v: np.broadcast_to(np.asarray(v, float), (k,)).copy()  # noqa: E731
+    return {
+        "stage": ints(stage),
+        "phase": np.broadcast_to(np.asarray(phase, object), (k,)).copy(),
+        "target_sx": targets[:, 0].copy(),
+        "target_sy": targets[:, 1].copy(),
+        "target_sz": targets[:, 2].copy(),
+        "sx": sx.copy(),
+        "sy": sy.copy(),
+        "sz": sz.copy(),
+        "sxy": sxy.copy(),
+        "syz": syz.copy(),
+        "szx": szx.copy(),
+        "ex": ex.copy(),
+        "ey": ey.copy(),
+        "ez": ez.copy(),
+        "p": p,
+        "tau_oct": measures.tau_oct(sx, sy, sz, sxy, syz, szx),
+        "stress_ratio": np.where(loaded, ratio, 0.0),
+        "gamma_oct": measures.gamma_oct(ex, ey, ez),
+        "eps_v": measures.eps_v(ex, ey, ez),
+        "mu_sigma": measures.mu_sigma(sx, sy, sz),
+        "n_contacts": ints(n_contacts),
+        "n_sliding": ints(n_sliding),
+        "n_slip_onsets": ints(n_slip_onsets),
+        "converged": ints(np.asarray(converged, bool)),
+        effort_name: ints(effort),
+        "residual": floats(residual),
+        "wall_s": floats(wall_s),
+        "volume": floats(volume),
+        "stress_asymmetry": np.array([measures.stress_asymmetry(s) for s in sigma]),
+    }
+
+
 def stage_row(
     *,
     stage: int,
@@ -211,47 +286,27 @@ def stage_row(
     wall_s: float,
 ) -> dict:
     """One stages.csv row from a stage's contact table or :func:`contact_columns` dict
-    (stress recomputed from contacts).
+    (stress recomputed from contacts): :func:`stage_columns` for one stage, as Python
+    scalars. Returns (the row, the stage's sliding set).
 
     ``effort_name`` is ``iterations`` (GEM) or ``steps`` (DEM): the column "effort" of
     :data:`STAGE_COLUMNS` takes that name in the file.
     """
-    column = lambda *k: np.column_stack([np.asarray(contacts[c], float) for c in k])  # noqa: E731
-    sigma = measures.love_weber_stress(column("fx", "fy", "fz"), column("lx", "ly", "lz"), volume)
-    sym = measures.symmetric_part(sigma)
-    sx, sy, sz = sym[0, 0], sym[1, 1], sym[2, 2]
-    sxy, syz, szx = sym[0, 1], sym[1, 2], sym[2, 0]
-    ex, ey, ez = (float(v) for v in strain)
     now = sliding_keys(contacts)
-    p = float(measures.mean_stress(sx, sy, sz))
-    return {
-        "stage": stage,
-        "phase": phase,
-        "target_sx": float(targets[0]),
-        "target_sy": float(targets[1]),
-        "target_sz": float(targets[2]),
-        "sx": sx,
-        "sy": sy,
-        "sz": sz,
-        "sxy": sxy,
-        "syz": syz,
-        "szx": szx,
-        "ex": ex,
-        "ey": ey,
-        "ez": ez,
-        "p": p,
-        "tau_oct": float(measures.tau_oct(sx, sy, sz, sxy, syz, szx)),
-        "stress_ratio": float(measures.stress_ratio(sx, sy, sz, sxy, syz, szx)) if p > 0 else 0.0,
-        "gamma_oct": float(measures.gamma_oct(ex, ey, ez)),
-        "eps_v": float(measures.eps_v(ex, ey, ez)),
-        "mu_sigma": float(measures.mu_sigma(sx, sy, sz)),
-        "n_contacts": int((np.asarray(contacts["fn"]) > 0).sum()),
-        "n_sliding": len(now),
-        "n_slip_onsets": len(now - previous_sliding),
-        "converged": int(bool(converged)),
-        effort_name: int(effort),
-        "residual": float(residual),
-        "wall_s": float(wall_s),
-        "volume": float(volume),
-        "stress_asymmetry": measures.stress_asymmetry(sigma),
-    }, now
+    cols = stage_columns(
+        stage=stage,
+        phase=phase,
+        targets=targets,
+        sigma=stage_stress(contacts, volume),
+        strain=strain,
+        volume=volume,
+        n_contacts=int((np.asarray(contacts["fn"]) > 0).sum()),
+        n_sliding=len(now),
+        n_slip_onsets=len(now - previous_sliding),
+        converged=converged,
+        effort_name=effort_name,
+        effort=effort,
+        residual=residual,
+        wall_s=wall_s,
+    )
+    return {k: v[0].item() if hasattr(v[0], "item") else v[0] for k, v in cols.items()}, now

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from pandas.api.types import is_numeric_dtype
 
 from gem.core.records import (
     CONTACT_COLUMNS,
@@ -89,15 +90,17 @@ def stage_columns(stages: pd.DataFrame) -> list[str]:
 
 
 def _check_finite(df: pd.DataFrame, what: str) -> None:
-    for col in df.columns:
-        if col in MAY_BE_EMPTY or not pd.api.types.is_numeric_dtype(df[col]):
-            continue
-        vals = df[col].to_numpy(dtype=float)
-        bad = ~np.isfinite(vals)
-        if bad.any():
-            raise ValueError(
-                f"refusing to write non-finite {what}.{col} at row {int(np.flatnonzero(bad)[0])}"
-            )
+    """No NaN or inf in a numeric column (but MAY_BE_EMPTY): names the first column, in
+    column order, and its first bad row. One block of all the columns at once (column by
+    column, pandas' indexing was a tenth of a small run's time)."""
+    cols = [c for c, t in df.dtypes.items() if c not in MAY_BE_EMPTY and is_numeric_dtype(t)]
+    if not cols or not len(df):
+        return
+    bad = ~np.isfinite(df[cols].to_numpy(dtype=float))
+    if bad.any():
+        j = int(np.flatnonzero(bad.any(axis=0))[0])
+        row = int(np.flatnonzero(bad[:, j])[0])
+        raise ValueError(f"refusing to write non-finite {what}.{cols[j]} at row {row}")
 
 
 def _json_default(o):

@@ -183,7 +183,7 @@ def simulate(scene, *, progress: bool | None = None):
                     f" reached at stage {out.stage}"
                 )
             end_reason, end_info = out.end or ("no_equilibrium", {})
-            ratio = rows[-1]["stress_ratio"] if rows else 0.0
+            ratio = float(stage_table(rows[-1:])["stress_ratio"].iloc[0]) if rows else 0.0
             tangent = end_info.get("tangent_ratio"), end_info.get("tangent_ratio_next")
             end_detail = (
                 f"stage {out.stage} ({out.phase}) has no equilibrium after {out.substeps} "
@@ -212,27 +212,27 @@ def simulate(scene, *, progress: bool | None = None):
         volume = (
             model.volume0 if settings.small else model.volume0 * float(np.prod(1.0 - eq.strain))
         )
-        row, previous = records.stage_row(
-            stage=out.stage,
-            phase=out.phase,
-            targets=out.target,
-            contacts=table,
-            strain=eq.strain,
-            volume=volume,
-            previous_sliding=previous,
-            converged=True,
-            effort_name="iterations",
-            effort=out.iterations,
-            residual=out.residual,
-            wall_s=time.perf_counter() - t0,
-        )
+        now = records.sliding_keys(table)
         detached_now = [int(i) for i in out.detached]
         if not detached_spans or detached_spans[-1]["spheres"] != detached_now:
             detached_spans.append(
                 {"from_stage": out.stage, "to_stage": out.stage, "spheres": detached_now}
             )
         detached_spans[-1]["to_stage"] = out.stage
-        row.update(
+        # the stage's raw record: its stages.csv row is computed with all the others
+        row = dict(
+            stage=out.stage,
+            phase=out.phase,
+            targets=out.target,
+            sigma=records.stage_stress(table, volume),
+            strain=eq.strain.copy(),
+            volume=volume,
+            n_contacts=int(keep.sum()),
+            n_sliding=len(now),
+            n_slip_onsets=len(now - previous),
+            effort=out.iterations,
+            residual=out.residual,
+            wall_s=time.perf_counter() - t0,
             n_detached=len(detached_now),
             substeps=out.substeps,
             coarse_substeps=out.coarse,
@@ -243,6 +243,7 @@ def simulate(scene, *, progress: bool | None = None):
             ),
             dissipation=eq.dissipation,
         )
+        previous = now
         rows.append(row)
         tables.append(table)
         if bar is not None:
@@ -251,7 +252,7 @@ def simulate(scene, *, progress: bool | None = None):
         bar.close()
     if end_reason is None:
         end_reason, end_detail = end_of_path(scene, targets, rows[-1]["stage"] if rows else 0)
-    stages = pd.DataFrame(rows)
+    stages = stage_table(rows)
     if len(stages):  # mixed control: stages are matched by target_ez (as in the DEM runs)
         by_stage = targets.set_index("stage")
         stages["control"] = by_stage.loc[stages["stage"], "control"].to_numpy()
@@ -311,6 +312,33 @@ def simulate(scene, *, progress: bool | None = None):
         slip_eps=1e-9,
     )
     return stages, contacts, meta
+
+
+EXTRA_COLUMNS = (
+    "n_detached",
+    "substeps",
+    "coarse_substeps",
+    "jump_ratio",
+    "work",
+    "stored_energy",
+    "dissipation",
+)
+
+
+def stage_table(rows: list[dict]) -> pd.DataFrame:
+    """stages.csv of the stages' raw records (:func:`simulate`), the invariants evaluated
+    once over the path (records.stage_columns), then GEM's own columns."""
+    if not rows:
+        return pd.DataFrame()
+    names = ("stage", "phase", "targets", "sigma", "strain", "volume", "n_contacts")
+    names += ("n_sliding", "n_slip_onsets", "effort", "residual", "wall_s")
+    cols = records.stage_columns(
+        **{k: [r[k] for r in rows] for k in names},
+        converged=True,
+        effort_name="iterations",
+    )
+    cols.update({k: [r[k] for r in rows] for k in EXTRA_COLUMNS})
+    return pd.DataFrame(cols)
 
 
 def run_to_dir(scene, out_dir: Path, *, progress: bool | None = None) -> Path:

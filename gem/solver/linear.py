@@ -31,6 +31,8 @@ is judged on the unshifted residual.
 
 from __future__ import annotations
 
+import functools
+
 import time
 
 import numpy as np
@@ -60,9 +62,19 @@ def single_blas_thread(kind: str):
     0.4 ms on one thread, 1–200 ms with two)."""
     from contextlib import nullcontext
 
-    from threadpoolctl import threadpool_limits
+    if kind != "lapack-lu":
+        return nullcontext()
+    return _blas_controller().limit(limits=1, user_api="blas")
 
-    return threadpool_limits(limits=1, user_api="blas") if kind == "lapack-lu" else nullcontext()
+
+@functools.lru_cache(maxsize=1)
+def _blas_controller():
+    """The process's BLAS libraries, found once: threadpoolctl scans every loaded library
+    each time it is asked (3 ms, 6 % of a coarse fcc14 run). This module imports
+    scipy.linalg (the dense LU's BLAS) and numpy, so the one scan sees both."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
 
 
 KINDS = ("lapack-lu", "pardiso", "superlu", "amg-krylov")
