@@ -50,3 +50,33 @@ def test_engine_dies_with_a_killed_worker(tmp_path):
         assert not _alive(engine), "the engine outlived its killed worker"
     finally:
         worker.kill()
+
+
+def test_stage_markers_stamped_by_the_harness_clock(tmp_path):
+    """Problem: an engine prints "GEMSTAGE_DONE 1", waits 0.3 s, prints "GEMSTAGE_DONE 2"
+    and a line that is not a marker. Expected: the log holds all three lines in order; the
+    clock file holds the two markers, 0.3 s apart or more (each stamped when it was read,
+    not when the process ended), and the end of the output after both."""
+    from pathlib import Path
+
+    from gem.engines.dem import run_subprocess
+
+    script = "echo GEMSTAGE_DONE 1 steps 5; sleep 0.3; echo GEMSTAGE_DONE 2 steps 7; echo done"
+    log, clock = tmp_path / "log", tmp_path / "clock"
+    wall = run_subprocess(
+        ["sh", "-c", script], Path(tmp_path), log, 60.0, clock=clock, marker=b"GEMSTAGE_DONE "
+    )
+    assert log.read_text().splitlines() == [
+        "GEMSTAGE_DONE 1 steps 5",
+        "GEMSTAGE_DONE 2 steps 7",
+        "done",
+    ]
+    lines = [ln.split(" ", 1) for ln in clock.read_text().splitlines()]
+    assert [rest for _, rest in lines] == [
+        "GEMSTAGE_DONE 1 steps 5",
+        "GEMSTAGE_DONE 2 steps 7",
+        "EOF",
+    ]
+    t1, t2, end = (float(t) for t, _ in lines)
+    assert t2 - t1 >= 0.3
+    assert t1 <= t2 <= end <= wall

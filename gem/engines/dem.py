@@ -15,6 +15,7 @@ import os
 import signal
 import subprocess
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,8 @@ from gem.core.rundir import write_run
 
 END_REASONS = ("path_complete", "stage_not_reached", "strain_runaway", "max_stages")
 LOG_NAME = "engine.log"
+# the harness' clock at the stage markers of an engine that has none (run_subprocess)
+CLOCK_NAME = "stage_clock.txt"
 
 
 # the neutral raw tables every DEM adapter parses its engine's output into (RawRun)
@@ -95,34 +98,66 @@ def _die_with_parent() -> None:
         pass
 
 
-def run_subprocess(argv, cwd: Path, log: Path, timeout_s: float) -> float:
-    """Run argv in its own process group; kill the whole group on timeout. Returns wall time."""
+def run_subprocess(
+    argv, cwd: Path, log: Path, timeout_s: float, clock: Path | None = None, marker=b""
+) -> float:
+    """Run argv in its own process group; kill the whole group on timeout. Returns wall time.
+
+    With ``clock``, the output is read through a pipe and every line that starts with
+    ``marker`` is written there as "<seconds since the start> <line>", stamped when the
+    harness read it, and "<seconds> EOF" when the output ends: an engine without a wall
+    clock of its own (LIGGGHTS) gets one per stage, start-up, checks and dumps included."""
     t0 = time.perf_counter()
     env = dict(os.environ, OMP_NUM_THREADS="1")
     with open(log, "wb") as fh:
         proc = subprocess.Popen(
             argv,
             cwd=cwd,
-            stdout=fh,
+            stdout=fh if clock is None else subprocess.PIPE,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
             env=env,
             preexec_fn=_die_with_parent,
         )
+        reader = None
+        if clock is not None:
+            reader = threading.Thread(
+                target=_copy_stamped, args=(proc.stdout, fh, clock, marker, t0), daemon=True
+            )
+            reader.start()
         try:
             rc = proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+            _join(reader)
             raise EngineError(f"{argv[0]} timed out after {timeout_s:g} s", log_tail(log)) from None
         except BaseException:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+            _join(reader)
             raise
+        _join(reader)
     if rc != 0:
         raise EngineError(f"{argv[0]} exited with status {rc}", log_tail(log))
     return time.perf_counter() - t0
+
+
+def _copy_stamped(pipe, log, clock: Path, marker: bytes, t0: float) -> None:
+    with open(clock, "w") as out:
+        for line in iter(pipe.readline, b""):
+            log.write(line)
+            if marker and line.startswith(marker):
+                out.write(f"{time.perf_counter() - t0:.6f} {line.decode(errors='replace')}")
+        out.write(f"{time.perf_counter() - t0:.6f} EOF\n")
+    pipe.close()
+
+
+def _join(reader) -> None:
+    # the pipe closes when the engine's process group has exited (or been killed)
+    if reader is not None:
+        reader.join(timeout=30)
 
 
 def assemble(
@@ -222,7 +257,15 @@ def run_dem(scene, adapter, out_dir: Path, *, progress: bool | None = None) -> P
         work = Path(work)
         script = adapter.export(scene, work)
         log = work / LOG_NAME
-        wall = run_subprocess(adapter.command(script), work, log, settings["timeout_s"])
+        marker = getattr(adapter, "STAGE_MARKER", b"")
+        wall = run_subprocess(
+            adapter.command(script),
+            work,
+            log,
+            settings["timeout_s"],
+            clock=work / CLOCK_NAME if marker else None,
+            marker=marker,
+        )
         try:
             raw = adapter.parse(work)
         except EngineError:
@@ -251,7 +294,7 @@ def run_dem(scene, adapter, out_dir: Path, *, progress: bool | None = None) -> P
         # the script, the data it reads and the log; raw per-stage tables are superseded
         # by stages.csv / contacts.parquet and stay out of the run dir (size). Long logs
         # (LIGGGHTS prints a few lines per `run`: ~6 MB for random141) are kept gzipped.
-        files = {p.name: p for p in work.iterdir() if p.is_file()}
+        files = {p.name: p for p in work.iterdir() if p.is_file() and p.name != CLOCK_NAME}
         if log.stat().st_size > 1_000_000:
             import gzip
 

@@ -62,6 +62,9 @@ TARGET_FILES = (
 )
 RAW_DIR = "raw"
 LOG_NAME = "log.liggghts"  # only when run by hand; the harness keeps the screen output
+# the screen line the deck prints when a stage is recorded (templates/liggghts_deck.in): the
+# harness stamps it with its own clock (LIGGGHTS has none a deck can read)
+STAGE_MARKER = b"GEMSTAGE_DONE "
 TEMPLATE = Path(__file__).with_name("templates") / "liggghts_deck.in"
 
 # compute pair/gran/local "pos id force force_normal force_tangential history delta":
@@ -564,6 +567,21 @@ def contacts_from_local(arr: np.ndarray, stage=None) -> pd.DataFrame:
 _STAMP = re.compile(r"(?:Setting up run at|finish time) (\w{3} \w{3} +\d+ \d\d:\d\d:\d\d \d{4})")
 
 
+def _stage_clock(text: str) -> dict:
+    """Wall time at each 'GEMSTAGE_DONE k' marker from the harness' clock file
+    (gem.engines.dem.run_subprocess), and at the end of the output ("end")."""
+    out = {}
+    for line in text.splitlines():
+        t, _, rest = line.partition(" ")
+        words = rest.split()
+        if words[:1] == ["EOF"]:
+            out["end"] = float(t)
+        elif len(words) >= 2 and words[0] == STAGE_MARKER.decode().strip():
+            out[int(words[1])] = float(t)
+    out.setdefault("end", max(out.values(), default=0.0))
+    return out
+
+
 def _stage_wall_times(log_text: str) -> tuple[dict, dict]:
     """Cumulative wall time at each 'GEMSTAGE_DONE k' marker, from the deck's log.
 
@@ -640,7 +658,13 @@ def parse(work_dir: Path):
     for c in ("stage", "steps", "converged", "step"):
         rs[c] = np.rint(rs[c].astype(float)).astype(int)
     phase = dict(zip(table["stage"].astype(int), table["phase"].astype(str)))
-    loop, timing = _stage_wall_times(log_text)
+    clock = work / dem.CLOCK_NAME
+    if clock.is_file():
+        loop, timing = _stage_clock(clock.read_text()), {}
+        note = "the harness' clock (since the process started) at each stage's marker line"
+    else:  # a work directory run without the harness' clock
+        loop, timing = _stage_wall_times(log_text)
+        note = "cumulative LIGGGHTS loop time scaled to the wall-clock span of its log (1 s stamps)"
     stages = rs.copy()
     stages["phase"] = [phase.get(int(k), "?") for k in stages["stage"]]
     stages["wall_s"] = [
@@ -704,10 +728,7 @@ def parse(work_dir: Path):
             )
     extra = {"liggghts": _diagnostics(work, stages, contacts, rs)}
     extra["liggghts"].update(timing)
-    extra["liggghts"]["wall_s_note"] = (
-        "stages wall_s: cumulative LIGGGHTS loop time scaled to the wall-clock span"
-        " of its log (1 s stamps)"
-    )
+    extra["liggghts"]["wall_s_note"] = "stages wall_s: " + note
     return RawRun(
         stages=stages[dem.RAW_STAGE_TABLE].reset_index(drop=True),
         contacts=contacts[dem.RAW_CONTACT_TABLE],

@@ -31,7 +31,9 @@ GEM: time per Newton iteration split into evaluate / assembly / solve from
 subprocess by :func:`gem.engines.gem.measure_floor` (assembly + one factorisation and
 solve of the first shear stage's reduced Jacobian with the library GEM chose).
 YADE / LIGGGHTS (random family up to 10⁴): steps per shear stage × time per step, from
-the engine's own per-stage clock (start-up and parsing excluded).
+the per-stage clock of the run (YADE's own; for LIGGGHTS, which has none a deck can read,
+the harness' stamp of each stage's marker line), checks and dumps included, start-up and
+parsing excluded.
 
 Writes ``bench.csv`` (one row per case and engine), ``README.md`` (tables, ratios
 GEM : fastest DEM and GEM : floor, the FCC checks) and ``time_per_stage.png`` (log-log,
@@ -293,8 +295,9 @@ def run_child(case: Case, engine: str, workdir: Path) -> Result:
             c = scene.data["contact"]
             res.check, res.check_ok = fcc_ratio_check(st, c["kn"], c["kt"])
     else:
-        # the engine's own clock per stage (wall_s column): start-up and the parse are
-        # not part of a stage; time per stage = steps per stage x time per step
+        # the run's clock per stage (wall_s column; LIGGGHTS: the harness' stamps, see
+        # gem.engines.dem.run_subprocess): start-up and the parse are not part of a stage;
+        # time per stage = steps per stage x time per step
         steps = sh["steps"].to_numpy(float)
         res.steps_per_stage = float(steps.mean()) if len(steps) else math.nan
         if res.steps_per_stage > 0:
