@@ -58,7 +58,9 @@ def sweeps(scene, engines) -> list[Setting]:
             f"loading.max_stages={max(1, int(round(max_st / f)))}",
         )
 
-    consolidation = f"loading.iso_increment={scene.data['loading']['iso_increment'] * 4.0!r}"
+    def consolidation_increment(f):  # the consolidation increment ×f
+        return (f"loading.iso_increment={scene.data['loading']['iso_increment'] * f!r}",)
+
     out = []
     if "gem" in engines:
         for f in (4.0, 2.0, 1.0, 0.5, 0.25, 0.125):
@@ -72,24 +74,34 @@ def sweeps(scene, engines) -> list[Setting]:
                         "gem", "path_tolerance", f"{turn:g}", (f"gem.path_tolerance={turn!r}",)
                     )
                 )
-        # the coarsest increment without sub-steps: the cheapest GEM run there is
+        # the coarsest increment without sub-steps, consolidation as shipped
         whole = ("gem.path_tolerance=0.0",)
         out.append(
             Setting("gem", "increment, path_tolerance", "×4, 0", shear_increment(4.0) + whole)
-        )
-        out.append(
-            Setting(
-                "gem",
-                "increment, iso_increment, path_tolerance",
-                "×4, ×4, 0",
-                shear_increment(4.0) + (consolidation,) + whole,
-            )
         )
         out.append(Setting("gem", "geometry", "small", ("gem.geometry=small",)))
     for e in engines:
         # consolidation in a quarter of the stages, for every engine: fcc14 is 84
         # consolidation stages and 42-100 shear stages, the same in every other setting
-        out.append(Setting(e, "iso_increment", "×4", (consolidation,)))
+        out.append(Setting(e, "iso_increment", "×4", consolidation_increment(4.0)))
+    for f in COARSE_FACTORS:
+        # both increments ×f, for every engine alike (DEM relaxes each stage to equilibrium
+        # however large its step); GEM also with its path tolerance coarsened: its error is
+        # set by the tolerance, not by the increment (fcc14 μσ = +1 at ×4 and ×8: 6.0e-4
+        # and 6.3e-4 at tolerance 0.01, 5.7e-3 and 1.0e-2 with whole stages)
+        coarse = shear_increment(f) + consolidation_increment(f)
+        for e in engines:
+            out.append(Setting(e, "increment, iso_increment", f"×{f:g}, ×{f:g}", coarse))
+        if "gem" in engines:
+            for turn in COARSE_PATH_TOLERANCES:
+                out.append(
+                    Setting(
+                        "gem",
+                        "increment, iso_increment, path_tolerance",
+                        f"×{f:g}, ×{f:g}, {turn:g}",
+                        coarse + (f"gem.path_tolerance={turn!r}",),
+                    )
+                )
     for e in [e for e in engines if e != "gem"]:
         d = scene.data[e]
         out.append(Setting(e, "default", "default", ()))
@@ -112,6 +124,8 @@ def sweeps(scene, engines) -> list[Setting]:
 REFERENCE_FACTOR = 16
 REFERENCE_PATH_TOLERANCE = 0.0005  # a quarter of the default: GEM's error is about linear in it
 PATH_TOLERANCES = (0.0, 0.02, 0.005, 0.002, 0.0005)
+COARSE_FACTORS = (4.0, 8.0)  # both increments ×f: the cheap end of every engine's trade
+COARSE_PATH_TOLERANCES = (0.0, 0.02, 0.01, 0.005)  # GEM at the coarse increments
 
 
 def reference_setting(scene, factor: int = REFERENCE_FACTOR, knob="reference") -> Setting:
