@@ -124,7 +124,7 @@ def sweeps(scene, engines) -> list[Setting]:
 REFERENCE_FACTOR = 16
 REFERENCE_PATH_TOLERANCE = 0.0005  # a quarter of the default: GEM's error is about linear in it
 PATH_TOLERANCES = (0.0, 0.02, 0.005, 0.002, 0.0005)
-COARSE_FACTORS = (4.0, 8.0)  # both increments ×f: the cheap end of every engine's trade
+COARSE_FACTORS = (4.0, 8.0, 16.0)  # both increments ×f: the cheap end of every engine's trade
 COARSE_PATH_TOLERANCES = (0.0, 0.02, 0.01, 0.005)  # GEM at the coarse increments
 
 
