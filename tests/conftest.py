@@ -77,28 +77,9 @@ def have(binary: str) -> bool:
     return shutil.which(binary) is not None
 
 
-# A regenerated packing against the committed one. Byte for byte where the BLAS kernels
-# are the ones the committed files were made with. OpenBLAS picks its dot and gemm kernels
-# by CPU (AVX-512 or AVX2), their summation order changes last bits, and the random
-# generators' small solves and LSQR deflation carry those to their output: on an AMD EPYC
-# (AVX2) random141 and random1k came out within 5.5e-16 and 3.3e-15 of d of the committed
-# files, with the same contacts. A change of the generator itself moves spheres by a
-# fraction of d, so 1e-12 d separates the two by three orders of magnitude either way.
-REGENERATED_TOL = 1e-12  # of the smallest diameter
-
-
 def assert_regenerates(out: Path, committed: Path) -> None:
-    """``out`` is ``committed`` byte for byte, or the same packing to round-off: same ids,
-    roles, contacts and rattlers, centres and radii within REGENERATED_TOL of d."""
-    from gem.core.packing import contact_pairs, read_packing
+    """``out`` is ``committed`` byte for byte, or the same packing to round-off
+    (gem.core.packing.regeneration_difference: BLAS kernels differ between CPUs)."""
+    from gem.core.packing import regeneration_difference
 
-    if out.read_bytes() == committed.read_bytes():
-        return
-    p, q = read_packing(committed), read_packing(out)
-    assert p.n == q.n and np.array_equal(p.boundary, q.boundary)
-    bound = REGENERATED_TOL * 2.0 * p.radius.min()
-    assert np.abs(p.radius - q.radius).max() <= bound
-    assert np.abs(p.pos - q.pos).max() <= bound
-    touching = lambda k: contact_pairs(k.pos, k.radius, 1e-9)[0]  # noqa: E731
-    assert np.array_equal(touching(p), touching(q))
-    assert np.array_equal(p.rattlers, q.rattlers)
+    assert regeneration_difference(out, committed) is None

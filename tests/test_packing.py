@@ -217,3 +217,28 @@ def test_pack_fcc_block_cli(tmp_path):
     )
     assert r.returncode == 2 and "--cells" in r.stderr and "Traceback" not in r.stderr
     assert not missing.exists()
+
+
+def test_regeneration_difference_separates_round_off_from_change(tmp_path):
+    """Problem: the committed random141 against itself, against a copy whose first centre
+    moved by 1e-15 d (a BLAS kernel's last bits), by 1e-6 d, and with one role swapped.
+    Answer: the same packing twice, then "moved by ..." and "roles differ"."""
+    from gem.core.packing import regeneration_difference
+
+    committed = PACKINGS / "random141.csv"
+    p = read_packing(committed)
+    d = 2.0 * p.radius.min()
+
+    def variant(name, shift=0.0, swap_role=False):
+        pos, boundary = p.pos.copy(), p.boundary.copy()
+        pos[0, 0] += shift * d
+        if swap_role:
+            boundary[np.flatnonzero(~boundary)[0]] = True
+        out = tmp_path / name
+        write_packing(Packing(pos, p.radius.copy(), boundary), out)
+        return out
+
+    assert regeneration_difference(committed, committed) is None
+    assert regeneration_difference(variant("ulp.csv", 1e-15), committed) is None
+    assert "moved by" in regeneration_difference(variant("far.csv", 1e-6), committed)
+    assert "roles differ" in regeneration_difference(variant("role.csv", 0, True), committed)

@@ -281,6 +281,39 @@ def read_packing(path, *, touch_tol: float = 1e-9) -> Packing:
     return p
 
 
+# A regenerated packing against a committed one. Byte for byte where the BLAS kernels are
+# the ones the committed file was made with. OpenBLAS picks its dot, gemm and LU kernels by
+# CPU (AVX-512 or AVX2), their summation orders differ in the last bits, and the random
+# generators' small solves and LSQR deflation carry those to their output: on an AMD EPYC
+# (AVX2) random141 and random1k came out within 5.5e-16 and 3.3e-15 of d of the committed
+# files, with the same contacts (docs/decisions.md §11). A change of the generator moves
+# spheres by a fraction of d, so 1e-12 d separates the two by orders of magnitude.
+REGENERATED_TOL = 1e-12  # of the smallest diameter
+
+
+def regeneration_difference(new_file, committed_file) -> str | None:
+    """None when ``new_file`` is ``committed_file`` byte for byte, or the same packing to
+    round-off (same ids, roles, touching pairs and rattlers; centres and radii within
+    REGENERATED_TOL of the smallest diameter); else what differs."""
+    new_file, committed_file = Path(new_file), Path(committed_file)
+    if new_file.read_bytes() == committed_file.read_bytes():
+        return None
+    p, q = read_packing(committed_file), read_packing(new_file)
+    if p.n != q.n or not np.array_equal(p.boundary, q.boundary):
+        return f"sphere count or roles differ ({q.n} spheres against {p.n})"
+    bound = REGENERATED_TOL * 2.0 * float(p.radius.min())
+    moved = max(float(np.abs(p.pos - q.pos).max()), float(np.abs(p.radius - q.radius).max()))
+    if moved > bound:
+        return f"centres or radii moved by {moved:.3g} (> {REGENERATED_TOL:g} d)"
+    if not np.array_equal(
+        contact_pairs(p.pos, p.radius, 1e-9)[0], contact_pairs(q.pos, q.radius, 1e-9)[0]
+    ):
+        return "the touching pairs differ"
+    if not np.array_equal(p.rattlers, q.rattlers):
+        return "the rattlers differ"
+    return None
+
+
 def validate(p: Packing, file=None, *, touch_tol: float = 1e-9) -> None:
     """Reject unusable packings; fill ``p.rattlers`` with what the solvers must know."""
     if not (np.isfinite(p.pos).all() and np.isfinite(p.radius).all()):

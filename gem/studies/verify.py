@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from gem.core.constants import ENGINES, PAPER_MU_SIGMAS as FCC_MU
+from gem.core.packing import regeneration_difference
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENES = ROOT / "reference_runs" / "scenes"
@@ -114,7 +115,9 @@ def log(msg: str) -> None:
 
 
 def check_packings() -> list[str]:
-    """The generator must still reproduce the committed packings byte for byte."""
+    """The generator must still reproduce the committed packings: byte for byte with the
+    BLAS kernels they were made with, to round-off on other CPUs
+    (gem.core.packing.regeneration_difference)."""
     problems = []
     with tempfile.TemporaryDirectory() as tmp:
         for kind, args in (
@@ -130,12 +133,15 @@ def check_packings() -> list[str]:
             )
             if r.returncode != 0:
                 problems.append(f"gemwb pack {kind} failed: {r.stderr.strip()}")
-            elif out.read_bytes() != (PACKINGS / f"{kind}.csv").read_bytes():
+            elif why := regeneration_difference(out, PACKINGS / f"{kind}.csv"):
                 problems.append(
                     f"gemwb pack {kind} no longer reproduces reference_runs/packings/{kind}.csv"
+                    f" ({why})"
                 )
-            else:
+            elif out.read_bytes() == (PACKINGS / f"{kind}.csv").read_bytes():
                 log(f"  packing {kind}: reproduced byte for byte")
+            else:
+                log(f"  packing {kind}: reproduced to round-off (this CPU's BLAS kernels)")
     return problems
 
 
