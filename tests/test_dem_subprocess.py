@@ -53,15 +53,16 @@ def test_engine_dies_with_a_killed_worker(tmp_path):
 
 
 def test_stage_markers_stamped_by_the_harness_clock(tmp_path):
-    """Problem: an engine prints "GEMSTAGE_DONE 1", waits 0.3 s, prints "GEMSTAGE_DONE 2"
+    """Problem: an engine prints "GEMSTAGE_DONE 1", waits 0.5 s, prints "GEMSTAGE_DONE 2"
     and a line that is not a marker. Expected: the log holds all three lines in order; the
-    clock file holds the two markers, 0.3 s apart or more (each stamped when it was read,
-    not when the process ended), and the end of the output after both."""
+    clock file holds the two markers stamped more than 0.25 s apart (each when the harness
+    read it, not when the process ended: the first read may lag its write by the shell's
+    start-up, measured 0.03 s), and the end of the output after both."""
     from pathlib import Path
 
     from gem.engines.dem import run_subprocess
 
-    script = "echo GEMSTAGE_DONE 1 steps 5; sleep 0.3; echo GEMSTAGE_DONE 2 steps 7; echo done"
+    script = "echo GEMSTAGE_DONE 1 steps 5; sleep 0.5; echo GEMSTAGE_DONE 2 steps 7; echo done"
     log, clock = tmp_path / "log", tmp_path / "clock"
     wall = run_subprocess(
         ["sh", "-c", script], Path(tmp_path), log, 60.0, clock=clock, marker=b"GEMSTAGE_DONE "
@@ -78,5 +79,5 @@ def test_stage_markers_stamped_by_the_harness_clock(tmp_path):
         "EOF",
     ]
     t1, t2, end = (float(t) for t, _ in lines)
-    assert t2 - t1 >= 0.3
+    assert t2 - t1 > 0.25
     assert t1 <= t2 <= end <= wall
