@@ -81,6 +81,19 @@ def test_out_dir_writes_a_run_directory_and_refuses_to_overwrite(tmp_path):
     assert len(again.stages) == len(run.stages)
 
 
+def test_meta_records_the_platform(tmp_path):
+    """A GEM run's meta.json names what its last bits depend on: numpy's and scipy's
+    versions and the BLAS kernels OpenBLAS chose for this CPU (docs/decisions.md §11)."""
+    scene = gem.Scene.from_dict(fcc14_data(), packing=gem.fcc14(), overrides=SHORT)
+    meta = gem.run(scene, out_dir=tmp_path / "run", progress=False).meta
+    info = meta["platform"]
+    assert info["libraries"]["numpy"] == np.__version__
+    assert {"numpy", "scipy", "numba"} <= set(info["libraries"])
+    # numpy's and scipy's OpenBLAS at least (MKL, once pypardiso is loaded, names none)
+    openblas = [lib for lib in info["blas"] if lib.get("internal_api") == "openblas"]
+    assert openblas and all(lib["architecture"] for lib in openblas)
+
+
 def test_a_run_directory_carries_its_packing(tmp_path):
     """A GEM run of an in-memory packing, written with out_dir and read back: Run.packing()
     is that packing (the run directory carries packing.csv; the scene's temporary file is

@@ -29,6 +29,39 @@ def now_iso() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
+def platform_info() -> dict:
+    """The machine and numerical libraries a run's last bits depend on: OpenBLAS picks its
+    kernels by CPU (``architecture``), and on an AVX2 CPU the generators and GEM's runs
+    differ from ones made with AVX-512 in the last bits (docs/decisions.md §11)."""
+    from importlib import metadata
+
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next(
+                (ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), ""
+            )
+    except OSError:
+        pass
+    versions = {}
+    for name in ("numpy", "scipy", "numba", "pandas", "pyarrow", "pypardiso"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    try:
+        from threadpoolctl import threadpool_info
+
+        blas = [
+            {k: lib.get(k) for k in ("internal_api", "version", "architecture", "filepath")}
+            for lib in threadpool_info()
+            if lib.get("user_api") == "blas"
+        ]
+    except Exception as exc:  # a diagnostic: its failure must not stop a run
+        blas = [{"error": f"{type(exc).__name__}: {exc}"}]
+    return {"machine": platform.machine(), "cpu": cpu, "libraries": versions, "blas": blas}
+
+
 def base_meta(scene, engine: str, engine_version: str, settings: dict) -> dict:
     """The part of meta.json every engine writes (docs/formats.md §3)."""
     import hashlib
@@ -43,6 +76,7 @@ def base_meta(scene, engine: str, engine_version: str, settings: dict) -> dict:
         "engine_version": engine_version,
         "workbench_version": WORKBENCH_VERSION,
         "python": platform.python_version(),
+        "platform": platform_info(),
         "scene_name": scene.name,
         "scene_file": str(scene.source),
         "overrides": list(scene.overrides),
