@@ -8,6 +8,7 @@ scene is already validated), runs the engine and writes the run directory throug
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import importlib
 import platform
 import sys
@@ -33,6 +34,25 @@ def platform_info() -> dict:
     """The machine and numerical libraries a run's last bits depend on: OpenBLAS picks its
     kernels by CPU (``architecture``), and on an AVX2 CPU the generators and GEM's runs
     differ from ones made with AVX-512 in the last bits (docs/decisions.md §11)."""
+    try:
+        from threadpoolctl import threadpool_info
+
+        # scanned at every run (0.9 ms): a BLAS loaded later (MKL, with pypardiso) shows up
+        blas = [
+            {k: lib.get(k) for k in ("internal_api", "version", "architecture", "filepath")}
+            for lib in threadpool_info()
+            if lib.get("user_api") == "blas"
+        ]
+    except Exception as exc:  # a diagnostic: its failure must not stop a run
+        blas = [{"error": f"{type(exc).__name__}: {exc}"}]
+    cached = _machine_and_versions()  # copied: a meta dict may be changed by its caller
+    return {**cached, "libraries": dict(cached["libraries"]), "blas": blas}
+
+
+@functools.lru_cache(maxsize=1)
+def _machine_and_versions() -> dict:
+    """CPU model and library versions, read once per process (importlib.metadata: 5.6 ms,
+    a seventh of a coarse fcc14 run, if read at every run)."""
     from importlib import metadata
 
     cpu = ""
@@ -49,17 +69,7 @@ def platform_info() -> dict:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             pass
-    try:
-        from threadpoolctl import threadpool_info
-
-        blas = [
-            {k: lib.get(k) for k in ("internal_api", "version", "architecture", "filepath")}
-            for lib in threadpool_info()
-            if lib.get("user_api") == "blas"
-        ]
-    except Exception as exc:  # a diagnostic: its failure must not stop a run
-        blas = [{"error": f"{type(exc).__name__}: {exc}"}]
-    return {"machine": platform.machine(), "cpu": cpu, "libraries": versions, "blas": blas}
+    return {"machine": platform.machine(), "cpu": cpu, "libraries": versions}
 
 
 def base_meta(scene, engine: str, engine_version: str, settings: dict) -> dict:
