@@ -32,7 +32,6 @@ is judged on the unshifted residual.
 from __future__ import annotations
 
 import functools
-
 import time
 
 import numpy as np

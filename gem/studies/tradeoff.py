@@ -1,12 +1,13 @@
 """Speed against accuracy (docs/model.md §11, issue 7): sweep the settings users trade,
 measure both.
 
-For one scene: a converged reference (GEM, increment/8, tolerance 1e-12, and the check
-that it is converged: GEM at increment/4 must differ from it far less than the smallest
-error reported), then one-at-a-time sweeps around each engine's defaults —
+For one scene: a converged reference (GEM, increment/16, tolerance 1e-12, path tolerance
+0.0005, and the check that it is converged: GEM at increment/8 must differ from it far
+less than the smallest error reported), then one-at-a-time sweeps around each engine's defaults —
 GEM: stress increment ×4 … ×1/8, Newton tolerance 1e-4 … 1e-12, small vs updated geometry;
 YADE / LIGGGHTS: damping, timestep factor, settling (unbalanced-force) tolerance, servo
-gain, density scaling; every engine: the consolidation increment ×4. Each run's error
+gain, density scaling; every engine: the consolidation increment ×4, and both increments
+×4, ×8 and ×16 (GEM there also at coarse path tolerances). Each run's error
 against the reference — γoct and εv at the run's own shear stages, the reference
 interpolated there in target σz (exact at common stages), RMS and max relative to the
 reference's max; the stress ratio of the first slip; the end of path — and its cost
