@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from gem import __version__ as WORKBENCH_VERSION
+from gem.core.blas import libraries
 from gem.core.constants import ENGINES  # noqa: F401  (re-exported: gem.engines.ENGINES)
 
 
@@ -35,14 +36,7 @@ def platform_info() -> dict:
     kernels by CPU (``architecture``), and on an AVX2 CPU the generators and GEM's runs
     differ from ones made with AVX-512 in the last bits (docs/decisions.md §11)."""
     try:
-        from threadpoolctl import threadpool_info
-
-        # scanned at every run (0.9 ms): a BLAS loaded later (MKL, with pypardiso) shows up
-        blas = [
-            {k: lib.get(k) for k in ("internal_api", "version", "architecture", "filepath")}
-            for lib in threadpool_info()
-            if lib.get("user_api") == "blas"
-        ]
+        blas = libraries()
     except Exception as exc:  # a diagnostic: its failure must not stop a run
         blas = [{"error": f"{type(exc).__name__}: {exc}"}]
     cached = _machine_and_versions()  # copied: a meta dict may be changed by its caller

@@ -102,24 +102,29 @@ def solver_model(scene, packing) -> Model:
     )
 
 
+TARGET_STRESS = ("target_sx", "target_sy", "target_sz")
+
+
 def solver_targets(targets) -> list[StageTarget]:
     """Stage targets as records: a "mixed" stage prescribes ε_z (contracts: target_ez)."""
-    stress = targets[["target_sx", "target_sy", "target_sz"]].to_numpy(float)
-    control = targets["control"].to_numpy() if "control" in targets else None
-    ez = targets["target_ez"].to_numpy(float) if "target_ez" in targets else None
-    out = []
-    for i, (stage, phase) in enumerate(zip(targets["stage"], targets["phase"])):
-        mixed = control is not None and control[i] == "mixed"
-        out.append(
-            StageTarget(
-                int(stage),
-                str(phase),
-                stress[i],
-                np.array([False, False, mixed]),
-                np.array([0.0, 0.0, ez[i] if mixed else 0.0]),
-            )
+    # column by column, as lists: pandas' selection of three columns took 0.5 ms
+    stress = np.column_stack([targets[k].to_numpy(float) for k in TARGET_STRESS])
+    n = len(targets)
+    control = targets["control"].tolist() if "control" in targets else ["stress"] * n
+    mixed = np.array(control) == "mixed"
+    ez = targets["target_ez"].to_numpy(float) if "target_ez" in targets else np.zeros(n)
+    return [
+        StageTarget(
+            int(stage),
+            str(phase),
+            stress[i],
+            np.array([False, False, bool(mixed[i])]),
+            np.array([0.0, 0.0, ez[i] if mixed[i] else 0.0]),
         )
-    return out
+        for i, (stage, phase) in enumerate(
+            zip(targets["stage"].tolist(), targets["phase"].tolist())
+        )
+    ]
 
 
 def scene_path(scene, packing, targets, ws=None):
@@ -133,7 +138,7 @@ def scene_path(scene, packing, targets, ws=None):
 
 def end_of_path(scene, targets, last_ok: int) -> tuple[str, str]:
     load = scene.data["loading"]
-    n_shear = int((targets["phase"] == "shear").sum())
+    n_shear = int((targets["phase"].to_numpy() == "shear").sum())
     if load["path"] != "isotropic" and n_shear == load["max_stages"]:
         return "max_stages", f"stage limit loading.max_stages = {load['max_stages']} reached"
     if load["path"] != "isotropic":
@@ -254,9 +259,9 @@ def simulate(scene, *, progress: bool | None = None):
         end_reason, end_detail = end_of_path(scene, targets, rows[-1]["stage"] if rows else 0)
     stages = stage_table(rows)
     if len(stages):  # mixed control: stages are matched by target_ez (as in the DEM runs)
-        by_stage = targets.set_index("stage")
-        stages["control"] = by_stage.loc[stages["stage"], "control"].to_numpy()
-        stages["target_ez"] = by_stage.loc[stages["stage"], "target_ez"].to_numpy(float)
+        at = np.searchsorted(targets["stage"].to_numpy(), stages["stage"].to_numpy())
+        stages["control"] = targets["control"].to_numpy()[at]
+        stages["target_ez"] = targets["target_ez"].to_numpy(float)[at]
     contacts = (
         pd.DataFrame({k: np.concatenate([t[k] for t in tables]) for k in records.CONTACT_COLUMNS})
         if tables

@@ -31,7 +31,6 @@ is judged on the unshifted residual.
 
 from __future__ import annotations
 
-import functools
 import time
 
 import numpy as np
@@ -39,6 +38,7 @@ from scipy.linalg import lapack
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from gem.core import blas
 from gem.core.pardiso import Pardiso, pardiso_available
 
 DENSE_UP_TO = 1500  # unknowns
@@ -63,17 +63,7 @@ def single_blas_thread(kind: str):
 
     if kind != "lapack-lu":
         return nullcontext()
-    return _blas_controller().limit(limits=1, user_api="blas")
-
-
-@functools.lru_cache(maxsize=1)
-def _blas_controller():
-    """The process's BLAS libraries, found once: threadpoolctl scans every loaded library
-    each time it is asked (3 ms, 6 % of a coarse fcc14 run). This module imports
-    scipy.linalg (the dense LU's BLAS) and numpy, so the one scan sees both."""
-    from threadpoolctl import ThreadpoolController
-
-    return ThreadpoolController()
+    return blas.controller().limit(limits=1, user_api="blas")
 
 
 KINDS = ("lapack-lu", "pardiso", "superlu", "amg-krylov")
