@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from pandas.api.types import is_numeric_dtype
 
 from gem.core.records import (
     CONTACT_COLUMNS,
@@ -91,16 +90,18 @@ def stage_columns(stages: pd.DataFrame) -> list[str]:
 
 def _check_finite(df: pd.DataFrame, what: str) -> None:
     """No NaN or inf in a numeric column (but MAY_BE_EMPTY): names the first column, in
-    column order, and its first bad row. One block of all the columns at once (column by
-    column, pandas' indexing was a tenth of a small run's time)."""
-    cols = [c for c, t in df.dtypes.items() if c not in MAY_BE_EMPTY and is_numeric_dtype(t)]
-    if not cols or not len(df):
+    column order, and its first bad row. One block of all the numeric columns at once
+    (select_dtypes keeps their order; column by column, or a list of names, pandas'
+    indexing took 1 ms a table, a tenth of a small run)."""
+    numeric = df.select_dtypes(include="number")
+    if not numeric.shape[1] or not len(df):
         return
-    bad = ~np.isfinite(df[cols].to_numpy(dtype=float))
+    bad = ~np.isfinite(numeric.to_numpy(dtype=float))
+    bad[:, numeric.columns.isin(list(MAY_BE_EMPTY))] = False
     if bad.any():
         j = int(np.flatnonzero(bad.any(axis=0))[0])
         row = int(np.flatnonzero(bad[:, j])[0])
-        raise ValueError(f"refusing to write non-finite {what}.{cols[j]} at row {row}")
+        raise ValueError(f"refusing to write non-finite {what}.{numeric.columns[j]} at row {row}")
 
 
 def _json_default(o):
