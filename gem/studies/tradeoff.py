@@ -7,7 +7,7 @@ less than the smallest error reported), then one-at-a-time sweeps around each en
 GEM: stress increment ×4 … ×1/8, Newton tolerance 1e-4 … 1e-12, small vs updated geometry;
 YADE / LIGGGHTS: damping, timestep factor, settling (unbalanced-force) tolerance, servo
 gain, density scaling; every engine: the consolidation increment ×4, and both increments
-×4, ×8 and ×16 (GEM there also at coarse path tolerances). Each run's error
+×4, ×8, ×16 and ×32 (GEM there also at coarse path tolerances). Each run's error
 against the reference — γoct and εv at the run's own shear stages, the reference
 interpolated there in target σz (exact at common stages), RMS and max relative to the
 reference's max; the stress ratio of the first slip; the end of path — and its cost
@@ -125,7 +125,9 @@ def sweeps(scene, engines) -> list[Setting]:
 REFERENCE_FACTOR = 16
 REFERENCE_PATH_TOLERANCE = 0.0005  # a quarter of the default: GEM's error is about linear in it
 PATH_TOLERANCES = (0.0, 0.02, 0.005, 0.002, 0.0005)
-COARSE_FACTORS = (4.0, 8.0, 16.0)  # both increments ×f: the cheap end of every engine's trade
+# both increments ×f: the cheap end of every engine's trade (×32: at ×16, random141's
+# YADE and LIGGGHTS were still getting faster at unchanged error, 3.1 and 2.1 s)
+COARSE_FACTORS = (4.0, 8.0, 16.0, 32.0)
 COARSE_PATH_TOLERANCES = (0.0, 0.02, 0.01, 0.005)  # GEM at the coarse increments
 
 
