@@ -365,3 +365,34 @@ def test_fcc14_against_gem_through_first_slip(tmp_path, mu_sigma):
         ("engine_sz", "target_sz"),
     ):
         assert (np.abs(lg[a] - lg[t]) <= tol).all(), a
+
+
+@needs_liggghts
+@pytest.mark.parametrize("gain", [0.2, 1.0])
+def test_random1k_consolidates_only_at_the_scenes_servo_gain(tmp_path, gain):
+    """random1k (999 spheres, 506 of them internal), isotropic consolidation to p0 = 2 in
+    two stages, LIGGGHTS with at most 10 000 steps a stage (docs/decisions.md §13).
+
+    Answer: at the scene's ``liggghts.servo_gain`` = 0.2 both stages are reached in about
+    1 000 steps each, with the servo's stress (the boundary forces') within stress_tol·p0
+    of its target. At gain 1 the
+    servo adds each strain correction before the slow internal relaxation has answered
+    the last one, hunts, and stage 1 is not reached (measured: not in 200 000 steps)."""
+    from gem.engines import run
+    from gem.core.rundir import read_run
+    from gem.core.scene import load_scene
+
+    scene_file = ROOT / "reference_runs" / "scenes" / "random1k.toml"
+    overrides = ["loading.iso_increment=1.0", "loading.max_stages=1"]
+    overrides += ["liggghts.max_steps_per_stage=10000", f"liggghts.servo_gain={gain!r}"]
+    scene = load_scene(scene_file, overrides)
+    assert load_scene(scene_file, []).data["liggghts"]["servo_gain"] == 0.2
+    out = read_run(run(scene, "liggghts", tmp_path / "run"))
+    iso = out.stages[out.stages["phase"] == "isotropic"]
+    if gain == 1.0:
+        assert out.meta["end_reason"] == "stage_not_reached" and len(iso) == 0
+        return
+    assert list(iso["stage"]) == [1, 2]
+    tol = scene.data["liggghts"]["stress_tol"] * scene.data["loading"]["p0"]
+    for axis in "xyz":  # the stress the servo controls (the boundary forces')
+        assert (np.abs(iso[f"engine_s{axis}"] - iso[f"target_s{axis}"]) <= tol).all(), axis
