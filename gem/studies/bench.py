@@ -21,7 +21,10 @@ Each (case, engine) runs in its own subprocess (``--child``) under a time limit 
 and never beyond what is left of the bench budget ``--budget-s``, 15 min by default) and
 an address-space limit (``--mem-gb``); a case that fails, runs out of time or of memory
 is reported as such. Peak RSS is that subprocess's (``os.wait4`` rusage: the GEM process,
-or the DEM engine process it waited for).
+or the DEM engine process it waited for). GEM's cases up to 10⁴ spheres run ``--repeats``
+times (3), the first before the DEM engines and the others after them, and the run with
+the median time per stage is reported (two benches 27 minutes apart had measured every
+GEM case 1.5–2× slower in the first, its DEM runs alike).
 
 Path per case: isotropic consolidation to p0 in ``iso`` stages, then ``shear`` triaxial
 stages (the scene's Δσz); time per stage and iterations per stage are over the shear
@@ -378,6 +381,26 @@ def run_case(case: Case, engine: str, limit_s: float, mem_gb: float, workdir: Pa
     return Result(**d)
 
 
+REPEAT_UP_TO = 10_000  # GEM cases up to this N run --repeats times (fcc100k once: a minute)
+
+
+def median_run(runs: list[Result]) -> Result:
+    """One GEM case's runs as one row: the run with the median s/stage (the lower of two),
+    every run's s/stage in ``extra["s_per_stage_runs"]``. A case whose first run is not ok
+    is that run (it is not repeated); a repeat that is not ok is named in the detail."""
+    first = runs[0]
+    if first.status != "ok":
+        return first
+    ok = sorted((r for r in runs if r.status == "ok"), key=lambda r: r.time_per_stage_s)
+    chosen = ok[(len(ok) - 1) // 2]
+    chosen.extra = dict(chosen.extra, s_per_stage_runs=[r.time_per_stage_s for r in runs])
+    bad = [r for r in runs if r.status != "ok"]
+    if bad:
+        note = f"{len(bad)} of {len(runs)} runs {bad[0].status}: {bad[0].detail}"
+        chosen.detail = (chosen.detail + "; " if chosen.detail else "") + note[:200]
+    return chosen
+
+
 def _fmt(v, spec=".3g"):
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "–"
@@ -433,12 +456,14 @@ def write_report(results: list[Result], out: Path, meta: dict) -> None:
         "s/stage (mean, median), it/stage, s/it: over the shear stages (the first of them "
         "redistributes the slips of the consolidation: the median is the steady stage); "
         "evaluate / assembly / solve: s per iteration over the whole run (meta.timing); "
-        "consolidation: wall time to p0.",
+        "consolidation: wall time to p0. Cases up to 10⁴ spheres run several times (the "
+        "first before the DEM engines, the others after them): the row is the run with the "
+        "median s/stage, and *runs* gives every run's s/stage.",
         "",
         "| case | N | status | stages (shear) | consolidation s | s/stage | median s/stage | "
-        "it/stage | s/it | evaluate | assembly | solve | floor (s) | GEM:floor per it | "
-        "peak RSS MB | solver |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "runs (s/stage) | it/stage | s/it | evaluate | assembly | solve | floor (s) | "
+        "GEM:floor per it | peak RSS MB | solver |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         if r.engine != "gem":
@@ -448,6 +473,7 @@ def write_report(results: list[Result], out: Path, meta: dict) -> None:
             f"| {r.label} | {r.n or '–'} | {r.status}{': ' + r.detail if r.detail else ''} | "
             f"{r.stages} ({r.shear_stages}) | {_fmt(r.consolidation_s)} | "
             f"{_fmt(r.time_per_stage_s)} | {_fmt(r.median_stage_s)} | "
+            f"{', '.join(_fmt(v) for v in r.extra.get('s_per_stage_runs', [])) or '–'} | "
             f"{_fmt(r.iterations_per_stage)} | {_fmt(r.time_per_iteration_s)} | "
             f"{_fmt(r.evaluate_per_iteration_s)} | {_fmt(r.assemble_per_iteration_s)} | "
             f"{_fmt(r.solve_per_iteration_s)} | {_fmt(r.floor_s)} | {_fmt(ratio)} | "
@@ -539,6 +565,12 @@ def main(argv=None) -> int:
     ap.add_argument("--max-n", type=int, default=200000, help="skip cases above this N")
     ap.add_argument("--engines", default="gem,yade,liggghts")
     ap.add_argument("--budget-s", type=float, default=840.0, help="whole bench (default 14 min)")
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="runs of each GEM case up to 10⁴ spheres (the median is reported)",
+    )
     ap.add_argument("--mem-gb", type=float, default=16.0, help="address-space limit per case")
     ap.add_argument(
         "--generate",
@@ -578,10 +610,22 @@ def main(argv=None) -> int:
     results = []
     with tempfile.TemporaryDirectory(prefix="gem-bench-") as tmp:
         # GEM over every size first (the point of the bench), then the DEM engines with
-        # what is left of the budget
-        for engine, case in [(e, c) for e in engines for c in chosen]:
+        # what is left of the budget, then GEM's repeats (REPEAT_UP_TO): apart in time, so
+        # that a slow spell of the machine does not fall on every run of a case
+        plan = [(e, c, 0) for e in engines for c in chosen]
+        if "gem" in engines:
+            plan += [
+                ("gem", c, k)
+                for k in range(1, max(1, args.repeats))
+                for c in chosen
+                if c.n_nominal <= REPEAT_UP_TO
+            ]
+        gem_runs: dict[str, list[Result]] = {}
+        for engine, case, k in plan:
             if engine != "gem" and not case.dem:
                 continue
+            if k and gem_runs[case.label][0].status != "ok":
+                continue  # a case that failed is reported, not repeated
             if engine != "gem" and not adapter(engine).available():
                 results.append(
                     Result(
@@ -594,7 +638,7 @@ def main(argv=None) -> int:
                 )
                 continue
             if case.label == "random100k" and random100k_packing(args.generate, say) is None:
-                results.append(
+                gem_runs.setdefault(case.label, []).append(
                     Result(
                         case.label,
                         case.family,
@@ -607,24 +651,25 @@ def main(argv=None) -> int:
                 continue
             left = args.budget_s - (time.monotonic() - t_start)
             if left < 10:
-                results.append(
-                    Result(case.label, case.family, engine, "skipped", "bench budget used up")
-                )
+                if not k:
+                    r = Result(case.label, case.family, engine, "skipped", "bench budget used up")
+                    (gem_runs.setdefault(case.label, []) if engine == "gem" else results).append(r)
                 continue
             limit = min(case.limit_s, left)
             say(
                 f"[{time.monotonic() - t_start:6.0f} s] {case.label} on {engine} "
-                f"(limit {limit:.0f} s) ..."
+                f"{'(repeat ' + str(k) + ') ' if k else ''}(limit {limit:.0f} s) ..."
             )
-            work = Path(tmp) / f"{case.label}-{engine}"
+            work = Path(tmp) / f"{case.label}-{engine}-{k}"
             work.mkdir()
             r = run_case(case, engine, limit, args.mem_gb, work)
-            results.append(r)
+            (gem_runs.setdefault(case.label, []) if engine == "gem" else results).append(r)
             say(
                 f"         {r.status} {r.detail[:100]} "
                 f"s/stage {_fmt(r.time_per_stage_s)}, peak {_fmt(r.peak_rss_mb, '.0f')} MB"
                 + (f"; {r.check}" if r.check else "")
             )
+        results = [median_run(gem_runs[c.label]) for c in chosen if c.label in gem_runs] + results
     meta["end"] = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     meta["load_end"] = " ".join(f"{v:.1f}" for v in os.getloadavg())
     write_report(results, Path(args.output), meta)
