@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import sys
 
+_cached = None  # (len(sys.modules) when scanned, the controller)
+
 
 def controller():
     """A threadpoolctl ``ThreadpoolController`` of the libraries loaded now."""
@@ -20,9 +22,6 @@ def controller():
 
         _cached = (len(sys.modules), ThreadpoolController())  # after its own import
     return _cached[1]
-
-
-_cached = None
 
 
 def libraries() -> list[dict]:

@@ -621,6 +621,10 @@ def main(argv=None) -> int:
                 if c.n_nominal <= REPEAT_UP_TO
             ]
         gem_runs: dict[str, list[Result]] = {}
+
+        def keep(r: Result) -> None:  # a GEM run joins its case's runs (median_run)
+            (gem_runs.setdefault(r.label, []) if r.engine == "gem" else results).append(r)
+
         for engine, case, k in plan:
             if engine != "gem" and not case.dem:
                 continue
@@ -638,7 +642,7 @@ def main(argv=None) -> int:
                 )
                 continue
             if case.label == "random100k" and random100k_packing(args.generate, say) is None:
-                gem_runs.setdefault(case.label, []).append(
+                keep(
                     Result(
                         case.label,
                         case.family,
@@ -652,8 +656,7 @@ def main(argv=None) -> int:
             left = args.budget_s - (time.monotonic() - t_start)
             if left < 10:
                 if not k:
-                    r = Result(case.label, case.family, engine, "skipped", "bench budget used up")
-                    (gem_runs.setdefault(case.label, []) if engine == "gem" else results).append(r)
+                    keep(Result(case.label, case.family, engine, "skipped", "bench budget used up"))
                 continue
             limit = min(case.limit_s, left)
             say(
@@ -663,7 +666,7 @@ def main(argv=None) -> int:
             work = Path(tmp) / f"{case.label}-{engine}-{k}"
             work.mkdir()
             r = run_case(case, engine, limit, args.mem_gb, work)
-            (gem_runs.setdefault(case.label, []) if engine == "gem" else results).append(r)
+            keep(r)
             say(
                 f"         {r.status} {r.detail[:100]} "
                 f"s/stage {_fmt(r.time_per_stage_s)}, peak {_fmt(r.peak_rss_mb, '.0f')} MB"

@@ -133,13 +133,13 @@ def check_packings() -> list[str]:
             )
             if r.returncode != 0:
                 problems.append(f"gemwb pack {kind} failed: {r.stderr.strip()}")
+            elif out.read_bytes() == (PACKINGS / f"{kind}.csv").read_bytes():
+                log(f"  packing {kind}: reproduced byte for byte")
             elif why := regeneration_difference(out, PACKINGS / f"{kind}.csv"):
                 problems.append(
                     f"gemwb pack {kind} no longer reproduces reference_runs/packings/{kind}.csv"
                     f" ({why})"
                 )
-            elif out.read_bytes() == (PACKINGS / f"{kind}.csv").read_bytes():
-                log(f"  packing {kind}: reproduced byte for byte")
             else:
                 log(f"  packing {kind}: reproduced to round-off (this CPU's BLAS kernels)")
     return problems
