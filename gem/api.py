@@ -22,7 +22,7 @@ from pathlib import Path
 
 from gem.core.errors import BadInput
 from gem.core.packing import Packing
-from gem.core.rundir import Run, is_run_dir, read_run
+from gem.core.rundir import Run, is_run_dir, probe_writable, read_run
 from gem.core.scene import Scene, load_scene
 
 __all__ = [
@@ -61,6 +61,7 @@ def check_out_dir(out_dir, overwrite: bool) -> Path:
             raise BadInput("already exists; choose another -o or pass --overwrite", file=out)
         if not is_run_dir(out):
             raise BadInput("exists and is not a run directory: not replaced", file=out)
+    probe_writable(out)
     return out
 
 

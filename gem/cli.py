@@ -24,7 +24,9 @@ def _scene(args):
 
 def cmd_pack(args) -> int:
     from gem.core import packing
+    from gem.core.rundir import probe_writable
 
+    probe_writable(args.output)  # before a generation that may take minutes
     if args.cells is not None and args.kind != "fcc_block":
         raise BadInput("--cells applies to fcc_block only", key="--cells", value=args.cells)
     if args.kind == "fcc14":
@@ -118,12 +120,14 @@ def cmd_run(args) -> int:
 
 
 def cmd_export(args) -> int:
+    from gem.core.rundir import probe_writable
     from gem.engines import adapter
 
     scene = _scene(args)
     if args.engine == "gem":
         raise BadInput("export is for the DEM engines", key="--engine", value="gem")
     out = Path(args.output)
+    probe_writable(out)
     out.mkdir(parents=True, exist_ok=True)
     script = adapter(args.engine).export(scene, out)
     print(f"wrote {script}")
@@ -305,6 +309,10 @@ def main(argv=None) -> int:
     except BrokenPipeError:  # `gemwb check … | head`: the reader left, not an error of ours
         sys.stderr.close()
         return 0
+    except OSError as exc:  # a file that cannot be read or written (checks missed it): one line
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"gemwb: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2 if exc.filename else 1
     except KeyboardInterrupt:
         print("gemwb: interrupted; nothing written", file=sys.stderr)
         return 130

@@ -232,6 +232,75 @@ def test_sweep_bad_grid_key_is_exit_2(tiny, tmp_path, capsys):
     assert_bad_input(rc, capsys, "contact.nope")
 
 
+# ----------------------------------------------------------------------------- output
+
+
+WRITERS = {
+    "pack": lambda tiny, out: ("pack", "fcc14", "-o", out),
+    "run": lambda tiny, out: ("run", tiny, "-o", out),
+    "export": lambda tiny, out: ("export", tiny, "--engine", "yade", "-o", out),
+    "compare": None,  # writes its report after comparing: test_compare_unwritable_report
+    "tradeoff": lambda tiny, out: ("tradeoff", tiny, "--engines", "gem", "-o", out),
+    "sweep": lambda tiny, out: (
+        "sweep",
+        tiny,
+        "--grid",
+        "contact.friction_deg=20",
+        "--engines",
+        "gem",
+        "-o",
+        out,
+    ),
+}
+
+
+@pytest.mark.parametrize("command", [c for c, f in WRITERS.items() if f is not None])
+def test_an_output_that_cannot_be_written_is_exit_2_before_any_work(
+    command, tiny, tmp_path, capsys, monkeypatch
+):
+    """`-o` under a regular file (no directory can be made there, even by root): exit 2
+    with one line naming the path, nothing created, and no work done first (the engines are
+    not called: `gemwb run … -o /proc/x` used to run the whole scene and then end in a
+    FileNotFoundError traceback)."""
+    from gem import engines
+    from gem.studies import sweep
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("an engine ran before the output was checked")
+
+    monkeypatch.setattr(engines, "run", no_work)
+    monkeypatch.setattr(sweep, "run_points", no_work)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    out = blocker / "sub" / "out"
+    before = sorted(p.name for p in tmp_path.iterdir())
+    rc = run_cli(*WRITERS[command](tiny, out))
+    assert_bad_input(rc, capsys, out, "not a directory")
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert blocker.read_text() == "not a directory"
+
+
+def test_compare_unwritable_report_is_exit_2(tiny_run, tmp_path, capsys):
+    """The comparison is printed, then the report directory cannot be made: one line, exit
+    2 (an OSError the checks did not anticipate is still one line, naming its file)."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    rc = run_cli("compare", tiny_run, tiny_run, "-o", blocker / "report")
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("gemwb: error:") and "a_file" in lines[0]
+
+
+def test_tradeoff_bad_scene_writes_nothing(tiny, tmp_path, capsys):
+    """Every scene is read before the output directory is made: a missing second scene
+    leaves no empty output directory behind."""
+    out = tmp_path / "t"
+    rc = run_cli("tradeoff", tiny, tmp_path / "missing.toml", "--engines", "gem", "-o", out)
+    assert_bad_input(rc, capsys, "missing.toml")
+    assert not out.exists()
+
+
 # ----------------------------------------------------------------------------- all
 
 

@@ -113,6 +113,25 @@ def test_zero_radius_refused(tmp_path):
         read_packing(bad(tmp_path, rows))
 
 
+@pytest.mark.parametrize(
+    "column, value", [(1, "1e300"), (4, "1e-9")], ids=["far-centre", "tiny-radius"]
+)
+def test_span_beyond_float_precision_refused(tmp_path, column, value):
+    """fcc14 (d = 1, span 2.4) with one centre at x = 1e300 (scipy's KD-tree overflowed: a
+    ValueError traceback) or one radius of 1e-9 (span/r = 2.4e9): float64 coordinate
+    differences across more than 10⁶ smallest radii are coarser than a 10⁻⁹ r overlap, so
+    the packing is refused naming the ratio; a sphere 10³ radii out is still read."""
+    rows = good_rows()
+    cells = rows[13].split(",")
+    cells[column] = value
+    rows[13] = ",".join(cells)
+    with pytest.raises(BadInput, match=r"span / smallest radius = .*id 13"):
+        read_packing(bad(tmp_path, rows))
+    cells[1:5] = ["500", "0", "0", "0.5"]
+    rows[13] = ",".join(cells)
+    assert read_packing(bad(tmp_path, rows)).n == 14
+
+
 def test_gross_overlap_refused(tmp_path):
     rows = good_rows()
     cells = rows[13].split(",")

@@ -23,6 +23,9 @@ COLUMNS = ["id", "x", "y", "z", "radius", "role"]
 ROLES = ("boundary", "internal")
 # Largest overlap a packing may start with, relative to the smaller radius: generated
 # packings carry ~1e-5; anything near 1e-2 is a gross overlap, not a touching state.
+# float64 keeps ~16 digits: across 10⁶ radii an overlap of 10⁻⁹ r (gem.touch_tol) is near
+# the round-off of a coordinate difference (a 10⁵-sphere packing spans ~10² radii)
+MAX_SPAN_IN_RADII = 1e6
 MAX_INITIAL_OVERLAP = 1e-3
 
 
@@ -321,6 +324,21 @@ def validate(p: Packing, file=None, *, touch_tol: float = 1e-9) -> None:
     if not (p.radius > 0).all():
         i = int(np.flatnonzero(~(p.radius > 0))[0])
         raise BadInput("radius must be > 0", file=file, key=f"radius of id {i}", value=p.radius[i])
+    if p.n:
+        lo, hi = (p.pos - p.radius[:, None]).min(axis=0), (p.pos + p.radius[:, None]).max(axis=0)
+        span = float(np.max(hi - lo))
+        r_min = float(p.radius.min())
+        if not span <= MAX_SPAN_IN_RADII * r_min:  # also an overflow to inf
+            far = np.abs(p.pos - np.median(p.pos, axis=0)).max(axis=1) + p.radius
+            i, j = int(np.argmax(far)), int(np.argmin(p.radius))
+            raise BadInput(
+                f"the packing spans {span:.3g} (id {i} the farthest out) and its smallest "
+                f"radius is {r_min:.3g} (id {j}): beyond {MAX_SPAN_IN_RADII:.0e} radii a "
+                "coordinate difference loses the precision of a contact overlap",
+                file=file,
+                key="span / smallest radius",
+                value=float(span / r_min),
+            )
     if p.boundary.sum() < 4:
         raise BadInput(
             "need at least 4 boundary particles (their hull defines the volume)",

@@ -205,6 +205,26 @@ def contacts_file(path) -> Path | None:
     return None
 
 
+def probe_writable(path) -> None:
+    """Raise :class:`BadInput` unless a directory can be made (or replaced) at ``path`` and
+    written into, before any work: its nearest existing ancestor, and ``path`` itself if it
+    is a directory already, must take a new entry (tried with a temporary directory that
+    is removed at once: permission bits say nothing to root). Nothing is left behind."""
+    from gem.core.errors import BadInput
+
+    path = Path(path).absolute()
+    ancestor = path.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    for where in [ancestor] + ([path] if path.is_dir() else []):
+        if not where.is_dir():
+            raise BadInput(f"cannot be written: {where} is not a directory", file=path)
+        try:
+            os.rmdir(tempfile.mkdtemp(prefix=".gemwb-probe-", dir=where))
+        except OSError as exc:
+            raise BadInput(f"cannot be written: {exc.strerror} in {where}", file=path) from None
+
+
 def write_run(
     out_dir, stages: pd.DataFrame, contacts: pd.DataFrame, meta: dict, files: dict | None = None
 ) -> Path:

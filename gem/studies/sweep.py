@@ -114,7 +114,6 @@ class Point:
         return f"{self.scene} {over} on {self.engine}"
 
 
-
 def add_cluster_arguments(ap) -> None:
     """``--workers N`` (alias ``--jobs``) and ``--scheduler ADDRESS``: where a study's points
     run (a LocalCluster of N processes, or an existing Dask cluster)."""
@@ -126,6 +125,7 @@ def add_cluster_arguments(ap) -> None:
         help="local worker processes (default: cores)",
     )
     ap.add_argument("--scheduler", default=None, help="Dask scheduler address ($GEMWB_SCHEDULER)")
+
 
 def show_progress(progress: bool | None = None) -> bool:
     if progress is not None:
@@ -595,8 +595,11 @@ def sweep_grid(
         grid = parse_grid(
             [f"{k}={','.join(_fmt(v) for v in vs)}" for k, vs in grid.items()], scene_file
         )
+    from gem.core.rundir import probe_writable
+
     out = Path(out_dir)
     points, rows = grid_points(scene_file, grid, list(engines), out, overrides)
+    probe_writable(out)
     out.mkdir(parents=True, exist_ok=True)
     results = run_points(
         points, workers=workers, scheduler=scheduler, cache_dir=out / "cache", progress=progress

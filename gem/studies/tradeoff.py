@@ -71,9 +71,7 @@ def sweeps(scene, engines) -> list[Setting]:
         for turn in PATH_TOLERANCES:
             if turn != scene.data["gem"]["path_tolerance"]:
                 out.append(
-                    Setting(
-                        "gem", "path_tolerance", f"{turn:g}", (f"gem.path_tolerance={turn!r}",)
-                    )
+                    Setting("gem", "path_tolerance", f"{turn:g}", (f"gem.path_tolerance={turn!r}",))
                 )
         # the coarsest increment without sub-steps, consolidation as shipped
         whole = ("gem.path_tolerance=0.0",)
@@ -359,6 +357,7 @@ SCENE_SET = [
 
 def main(argv=None) -> int:
     from gem.report.markdown import md_table
+    from gem.core.rundir import probe_writable
     from gem.core.scene import load_scene
     from gem.studies.sweep import client_for, failures
 
@@ -382,22 +381,22 @@ def main(argv=None) -> int:
         if args.scenes
         else [(n, str(SCENES / f), ov) for n, f, ov in SCENE_SET]
     )
+    # every scene read (and so checked) before anything is written
+    scenes = [load_scene(path, list(base)) for _, path, base in cases]
     out = Path(args.output)
+    probe_writable(out)
     out.mkdir(parents=True, exist_ok=True)
     cache = out / "cache"
     tables, cheap, notes_all, versions = [], [], [], {}
     with client_for(args.workers, args.scheduler) as client:
-        for name, path, base in cases:
-            scene = load_scene(path, list(base))
+        for (name, path, base), scene in zip(cases, scenes):
             todo = [
                 reference_setting(scene),
                 reference_setting(scene, 8, "reference check"),
             ] + sweeps(scene, engines)
             t0 = time.perf_counter()
             pts = points(path, base, todo, args.repeats)
-            recs = [
-                with_setting(r, s) for s, r in zip(todo, run_timed(pts, todo, client, cache))
-            ]
+            recs = [with_setting(r, s) for s, r in zip(todo, run_timed(pts, todo, client, cache))]
             for s, r in zip(todo, recs):
                 versions.setdefault(s.engine, r.get("version", "?"))
                 print(
@@ -442,9 +441,7 @@ def main(argv=None) -> int:
         f"Error metric: `{ERROR}` — max over the shear path of |γoct − γoct,ref| "
         "at the run's shear stages (the 16x finer reference interpolated in target σz; "
         "exact at common stages), relative to the reference's max γoct (the paper's γoct). "
-        "Engines: "
-        + ", ".join(f"{e} {versions.get(e, '?')}" for e in engines)
-        + ".",
+        "Engines: " + ", ".join(f"{e} {versions.get(e, '?')}" for e in engines) + ".",
         "",
     ] + [f"- {n}" for n in notes_all]
     for name, *_ in cases:
