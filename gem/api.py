@@ -39,6 +39,8 @@ __all__ = [
 
 
 def _scene(scene, overrides=()) -> Scene:
+    if isinstance(overrides, str):  # one KEY=VALUE, not its characters
+        overrides = (overrides,)
     if isinstance(scene, Scene):
         return scene.with_overrides(overrides) if overrides else scene
     return load_scene(scene, list(overrides))

@@ -44,6 +44,15 @@ def test_packing_from_arrays_and_lists():
     assert p.pos.shape == (2, 3) and p.radius.dtype == float and p.boundary.dtype == bool
     with pytest.raises(BadInput, match="same spheres"):
         gem.Packing(pos=np.zeros((3, 3)), radius=np.ones(2), boundary=np.ones(3, bool))
+    # centres as 3 rows of (x, y): refused as given, not reshaped into 2 spheres
+    with pytest.raises(BadInput, match="pos must be N×3 \\(centres\\), got 3×2"):
+        gem.Packing(pos=np.zeros((3, 2)), radius=np.ones(3), boundary=np.ones(3, bool))
+
+
+def test_one_override_may_be_a_string():
+    """gem.run(scene, overrides="KEY=VALUE") is that one override, not its characters."""
+    ok = gem.api._scene(str(FCC14), "loading.mu_sigma=0.5")
+    assert ok.data["loading"]["mu_sigma"] == 0.5
 
 
 def test_fcc14_is_the_paper_cell():

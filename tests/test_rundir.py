@@ -71,3 +71,64 @@ def test_contacts_file_deterministic(tmp_path):
     assert (tmp_path / "a" / "contacts.parquet").read_bytes() == (
         tmp_path / "b" / "contacts.parquet"
     ).read_bytes()
+
+
+def _edit_stages(run_dir, edit):
+    df = edit(pd.read_csv(run_dir / "stages.csv"))
+    df.to_csv(run_dir / "stages.csv", index=False)
+
+
+CORRUPTIONS = {
+    # what was done to a good run directory -> (the file named, a phrase of the message)
+    "meta not JSON": (
+        lambda d: (d / "meta.json").write_text("{bad json"),
+        "meta.json",
+        "not valid JSON",
+    ),
+    "meta a list": (lambda d: (d / "meta.json").write_text("[1, 2]"), "meta.json", "object"),
+    "stages empty": (lambda d: (d / "stages.csv").write_text(""), "stages.csv", "stages table"),
+    "column missing": (
+        lambda d: _edit_stages(d, lambda df: df.drop(columns=["sz"])),
+        "stages.csv",
+        "sz = None: missing column",
+    ),
+    "NaN strain": (
+        lambda d: _edit_stages(d, lambda df: df.assign(ez=np.nan)),
+        "stages.csv",
+        "ez at row 0 = nan: not finite",
+    ),
+    "text in a number column": (
+        lambda d: _edit_stages(d, lambda df: df.assign(ez="abc")),
+        "stages.csv",
+        "ez at row 0 = 'abc': not a number",
+    ),
+    "contacts not Parquet": (
+        lambda d: (d / "contacts.parquet").write_bytes(b"garbage"),
+        "contacts.parquet",
+        "not a contacts table",
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(CORRUPTIONS))
+def test_a_corrupt_run_directory_is_bad_input_naming_the_file(tmp_path, name):
+    """A run directory written by write_run, then damaged by hand: reading it (stages and
+    meta at once, contacts when first used) raises BadInput naming the file and, in a table,
+    the column and row — never a pandas/pyarrow/json traceback, and never a NaN strain that a
+    comparison would silently skip (`gemwb compare` passed a run whose ez had a NaN)."""
+    from gem.core.errors import BadInput
+
+    stages, contacts = tables()
+    run_dir = write_run(tmp_path / "r", stages, contacts, {"engine": "gem"})
+    damage, file, phrase = CORRUPTIONS[name]
+    damage(run_dir)
+    with pytest.raises(BadInput) as err:
+        read_run(run_dir).contacts
+    assert file in str(err.value) and phrase in str(err.value), str(err.value)
+
+
+def test_a_run_without_stages_still_reads(tmp_path):
+    """A run that ended before its first stage writes the header only: it reads (0 rows)."""
+    stages, contacts = tables()
+    run_dir = write_run(tmp_path / "r", stages.iloc[:0], contacts.iloc[:0], {"engine": "gem"})
+    assert len(read_run(run_dir).stages) == 0

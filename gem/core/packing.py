@@ -39,7 +39,11 @@ class Packing:
 
     def __post_init__(self):
         # accept lists and other array-likes; shapes are checked here, geometry by validate()
-        self.pos = np.asarray(self.pos, dtype=float).reshape(-1, 3)
+        pos = np.asarray(self.pos, dtype=float)
+        if pos.ndim != 2 or pos.shape[1] != 3:
+            shape = "×".join(str(k) for k in pos.shape) or "scalar"
+            raise BadInput(f"pos must be N×3 (centres), got {shape}", key="Packing")
+        self.pos = pos
         self.radius = np.asarray(self.radius, dtype=float).reshape(-1)
         self.boundary = np.asarray(self.boundary, dtype=bool).reshape(-1)
         n = len(self.radius)

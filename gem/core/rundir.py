@@ -83,8 +83,7 @@ class Run:
 
 
 def stage_columns(stages: pd.DataFrame) -> list[str]:
-    effort = "iterations" if "iterations" in stages.columns else "steps"
-    cols = [effort if c == "effort" else c for c in STAGE_COLUMNS]
+    cols = _effort_columns(stages.columns)
     return cols + [c for c in stages.columns if c not in cols]
 
 
@@ -188,13 +187,79 @@ def write_contacts(contacts: pd.DataFrame, path) -> None:
 
 def read_contacts(path) -> pd.DataFrame:
     """The contacts table of a run directory: ``contacts.parquet``, else the older
-    ``contacts.csv.gz``; the same columns and dtypes either way."""
-    path = Path(path)
-    if (path / CONTACTS_FILE).is_file():
-        import pyarrow.parquet as pq
+    ``contacts.csv.gz``; the same columns and dtypes either way. A file that is not such a
+    table is :class:`BadInput` naming it."""
+    from gem.core.errors import BadInput
 
-        return pq.read_table(path / CONTACTS_FILE).to_pandas()
-    return pd.read_csv(path / LEGACY_CONTACTS_FILE)
+    path = Path(path)
+    file = path / CONTACTS_FILE
+    try:
+        if file.is_file():
+            import pyarrow.parquet as pq
+
+            table = pq.read_table(file).to_pandas()
+        else:
+            file = path / LEGACY_CONTACTS_FILE
+            table = pd.read_csv(file)
+    except (OSError, ValueError, pd.errors.ParserError) as exc:  # ArrowInvalid: a ValueError
+        raise BadInput(f"not a contacts table ({_first_line(exc)})", file=file) from None
+    missing = [c for c in CONTACT_COLUMNS if c not in table.columns]
+    if missing:
+        raise BadInput("missing column", file=file, key=missing[0])
+    return table
+
+
+def _first_line(exc: Exception) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+
+
+def _effort_columns(columns) -> list[str]:
+    """STAGE_COLUMNS with the effort column as the table names it (GEM's iterations, the
+    DEM engines' steps)."""
+    effort = "iterations" if "iterations" in columns else "steps"
+    return [effort if c == "effort" else c for c in STAGE_COLUMNS]
+
+
+def read_stages(file) -> pd.DataFrame:
+    """A run's stages.csv, checked as a run writes it: every STAGE_COLUMNS column present,
+    numeric where it is a number, and finite (but MAY_BE_EMPTY). A file that is not such a
+    table — hand-edited, truncated, NaN — is :class:`BadInput` naming file, column and row,
+    never a comparison that silently skips the bad value."""
+    from gem.core.errors import BadInput
+
+    file = Path(file)
+    try:
+        stages = pd.read_csv(file)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise BadInput(f"not a stages table ({_first_line(exc)})", file=file) from None
+    columns = _effort_columns(stages.columns)
+    for col in columns:
+        if col not in stages.columns:
+            raise BadInput("missing column", file=file, key=col)
+    if not len(stages):
+        return stages
+    for col in columns:
+        if col == "phase":
+            continue
+        values = stages[col]
+        if not pd.api.types.is_numeric_dtype(values):
+            bad = pd.to_numeric(values, errors="coerce").isna() & values.notna()
+            row = int(np.flatnonzero(bad.to_numpy())[0]) if bad.any() else 0
+            raise BadInput(
+                "not a number", file=file, key=f"{col} at row {row}", value=values.iloc[row]
+            )
+        if col in MAY_BE_EMPTY:
+            continue
+        finite = np.isfinite(values.to_numpy(dtype=float))
+        if not finite.all():
+            row = int(np.flatnonzero(~finite)[0])
+            raise BadInput(
+                "not finite (a run never writes NaN or inf)",
+                file=file,
+                key=f"{col} at row {row}",
+                value=float(values.iloc[row]),
+            )
+    return stages
 
 
 def contacts_file(path) -> Path | None:
@@ -304,6 +369,11 @@ def read_run(path) -> Run:
         raise BadInput(
             f"not a run directory: {CONTACTS_FILE} (or {LEGACY_CONTACTS_FILE}) missing", file=path
         )
-    stages = pd.read_csv(path / "stages.csv")
-    meta = json.loads((path / "meta.json").read_text())
+    stages = read_stages(path / "stages.csv")
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BadInput(f"not valid JSON ({_first_line(exc)})", file=path / "meta.json") from None
+    if not isinstance(meta, dict):
+        raise BadInput("not a JSON object", file=path / "meta.json")
     return Run(path=path, stages=stages, contacts_data=None, meta=meta)
