@@ -81,3 +81,51 @@ def test_stage_markers_stamped_by_the_harness_clock(tmp_path):
     t1, t2, end = (float(t) for t, _ in lines)
     assert t2 - t1 > 0.25
     assert t1 <= t2 <= end <= wall
+
+
+def test_a_hung_engine_is_killed_at_its_time_limit_with_its_log(tmp_path):
+    """Problem: an "engine" prints a line, then hangs (its child too, in the same process
+    group). Expected: EngineError naming the engine and the limit after ~0.5 s, not 60 s;
+    the log's tail in the error; every process of the group gone."""
+    from pathlib import Path
+
+    import pytest
+
+    from gem.core.errors import EngineError
+    from gem.engines.dem import run_subprocess
+
+    pidfile = tmp_path / "child.pid"
+    script = f"echo started; sleep 60 & echo $! > {pidfile}; wait"
+    t0 = time.perf_counter()
+    with pytest.raises(EngineError) as err:
+        run_subprocess(["sh", "-c", script], Path(tmp_path), tmp_path / "log", 0.5, name="toy")
+    assert time.perf_counter() - t0 < 10.0
+    assert str(err.value) == "toy timed out after 0.5 s" and "started" in err.value.log_tail
+    child = int(pidfile.read_text())
+    for _ in range(100):
+        if not _alive(child):
+            break
+        time.sleep(0.05)
+    assert not _alive(child), "the hung engine's child survived the time limit"
+
+
+def test_a_crashed_engine_is_an_engine_error_with_its_log(tmp_path):
+    """Problem: an "engine" writes an error message and exits with status 3. Expected:
+    EngineError "<name> exited with status 3" carrying the message in its log tail."""
+    from pathlib import Path
+
+    import pytest
+
+    from gem.core.errors import EngineError
+    from gem.engines.dem import run_subprocess
+
+    with pytest.raises(EngineError) as err:
+        run_subprocess(
+            ["sh", "-c", "echo 'ERROR: lost atoms'; exit 3"],
+            Path(tmp_path),
+            tmp_path / "log",
+            30.0,
+            name="toy",
+        )
+    assert str(err.value) == "toy exited with status 3"
+    assert "ERROR: lost atoms" in err.value.log_tail

@@ -326,6 +326,24 @@ def test_liggghts_error_is_an_engine_error(tmp_path):
     assert "ERROR" in err.value.log_tail
 
 
+@needs_liggghts
+def test_liggghts_over_its_time_limit_is_exit_1_naming_it(tmp_path, capsys):
+    """`gemwb run fcc14 --engine liggghts --set liggghts.timeout_s=1` (the path takes ~5 s):
+    exit 1, the first line names LIGGGHTS and the limit — not the ``stdbuf`` wrapper it runs
+    under, as it did — the log's tail follows, and no run directory is left."""
+    from gem import cli
+
+    out = tmp_path / "run"
+    rc = cli.main(
+        ["run", str(FCC14), "--engine", "liggghts", "--set", "liggghts.timeout_s=1", "-o", str(out)]
+    )
+    err = capsys.readouterr().err
+    assert rc == 1, err
+    assert err.splitlines()[0] == "gemwb: engine error: liggghts timed out after 1 s", err
+    assert "--- log tail ---" in err and err.split("--- log tail ---", 1)[1].strip()
+    assert not out.exists() and [p.name for p in tmp_path.iterdir()] == []
+
+
 def _first_slip(stages: pd.DataFrame):
     s = stages[stages["n_slip_onsets"] > 0]
     return int(s["stage"].iloc[0]) if len(s) else None

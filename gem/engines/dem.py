@@ -99,15 +99,24 @@ def _die_with_parent() -> None:
 
 
 def run_subprocess(
-    argv, cwd: Path, log: Path, timeout_s: float, clock: Path | None = None, marker=b""
+    argv,
+    cwd: Path,
+    log: Path,
+    timeout_s: float,
+    clock: Path | None = None,
+    marker=b"",
+    name: str | None = None,
 ) -> float:
     """Run argv in its own process group; kill the whole group on timeout. Returns wall time.
+    ``name``: the engine the errors name (default: the program, which may be a wrapper —
+    LIGGGHTS runs under ``stdbuf``).
 
     With ``clock``, the output is read through a pipe and every line that starts with
     ``marker`` is written there as "<seconds since the start> <line>", stamped when the
     harness read it, and "<seconds> EOF" when the output ends: an engine without a wall
     clock of its own (LIGGGHTS) gets one per stage, start-up, checks and dumps included."""
     t0 = time.perf_counter()
+    name = name or Path(argv[0]).name
     env = dict(os.environ, OMP_NUM_THREADS="1")
     with open(log, "wb") as fh:
         proc = subprocess.Popen(
@@ -132,7 +141,7 @@ def run_subprocess(
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
             _join(reader)
-            raise EngineError(f"{argv[0]} timed out after {timeout_s:g} s", log_tail(log)) from None
+            raise EngineError(f"{name} timed out after {timeout_s:g} s", log_tail(log)) from None
         except BaseException:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
@@ -140,7 +149,7 @@ def run_subprocess(
             raise
         _join(reader)
     if rc != 0:
-        raise EngineError(f"{argv[0]} exited with status {rc}", log_tail(log))
+        raise EngineError(f"{name} exited with status {rc}", log_tail(log))
     return time.perf_counter() - t0
 
 
@@ -265,6 +274,7 @@ def run_dem(scene, adapter, out_dir: Path, *, progress: bool | None = None) -> P
             settings["timeout_s"],
             clock=work / CLOCK_NAME if marker else None,
             marker=marker,
+            name=adapter.NAME,
         )
         try:
             raw = adapter.parse(work)
