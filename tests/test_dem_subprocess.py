@@ -11,6 +11,8 @@ import sys
 import textwrap
 import time
 
+import pytest
+
 
 def _alive(pid: int) -> bool:
     try:
@@ -129,3 +131,29 @@ def test_a_crashed_engine_is_an_engine_error_with_its_log(tmp_path):
         )
     assert str(err.value) == "toy exited with status 3"
     assert "ERROR: lost atoms" in err.value.log_tail
+
+
+@pytest.mark.parametrize(
+    "changes, checks, says",
+    [
+        (1497, 500, "the servo hunts"),  # random1k at gain 1 (measured)
+        (0, 10000, "kept its sign"),  # fcc14 μσ = −1 past its peak (measured)
+        (0, 15, None),  # a stage cut short after 300 steps: too few checks to tell
+        (40, 500, None),  # an occasional overshoot
+    ],
+)
+def test_servo_diagnosis_of_a_stage_not_reached(changes, checks, says):
+    """Both DEM scripts count the sign changes of their servo's stress error in a stage
+    they do not reach; the harness names a hunting servo (and its remedy) or an error of
+    one sign (the target is beyond the packing), and adds nothing when the count says
+    neither."""
+    from gem.engines.dem import servo_diagnosis
+
+    detail = "stage 1: stress error 0.8 after 10 steps; "
+    detail += f"servo error sign changes {changes} in {checks} checks"
+    out = servo_diagnosis(detail, "liggghts")
+    assert out.startswith(detail)
+    if says is None:
+        assert out == detail
+    else:
+        assert says in out and ("servo_gain" in out) == (says == "the servo hunts")

@@ -344,29 +344,6 @@ def test_liggghts_over_its_time_limit_is_exit_1_naming_it(tmp_path, capsys):
     assert not out.exists() and [p.name for p in tmp_path.iterdir()] == []
 
 
-@pytest.mark.parametrize(
-    "changes, checks, says",
-    [
-        (1497, 500, "the servo hunts"),  # random1k at gain 1 (measured)
-        (0, 10000, "kept its sign"),  # fcc14 μσ = −1 past its peak (measured)
-        (0, 15, None),  # a stage cut short after 300 steps: too few checks to tell
-        (40, 500, None),  # an occasional overshoot
-    ],
-)
-def test_servo_diagnosis_of_a_stage_not_reached(changes, checks, says):
-    """The deck counts the sign changes of its servo's stress error; the adapter names a
-    hunting servo (and its remedy) or an error of one sign (the target is beyond the
-    packing), and adds nothing when the count says neither."""
-    detail = "stage 1: stress error 0.8 after 10 steps; "
-    detail += f"servo error sign changes {changes} in {checks} checks"
-    out = L.servo_diagnosis(detail)
-    assert out.startswith(detail)
-    if says is None:
-        assert out == detail
-    else:
-        assert says in out and ("servo_gain" in out) == (says == "the servo hunts")
-
-
 def _first_slip(stages: pd.DataFrame):
     s = stages[stages["n_slip_onsets"] > 0]
     return int(s["stage"].iloc[0]) if len(s) else None

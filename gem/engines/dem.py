@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import subprocess
 import tempfile
@@ -251,6 +252,31 @@ def assemble(
     return stages, contacts, info
 
 
+SERVO_SIGN_CHANGES = re.compile(r"servo error sign changes (\d+) in ([\d.]+) checks")
+HUNTING_CHECKS = 20  # checks a stage must have run before its sign changes say anything
+
+
+def servo_diagnosis(detail: str, engine: str) -> str:
+    """A DEM script's stage_not_reached detail, with what its servo did (both scripts count
+    the sign changes of the servo's stress error over the axes it holds): about once a
+    check or more is a servo that hunts — LIGGGHTS on random1k at gain 1: 1497 sign
+    changes in 500 checks — and the remedy is a lower gain (docs/decisions.md §13). At a
+    peak the error keeps its sign (fcc14 μσ = −1 and −0.5: none in 10 000 checks): the
+    packing does not carry the target."""
+    m = SERVO_SIGN_CHANGES.search(detail)
+    if not m:
+        return detail
+    changes, checks = int(m.group(1)), float(m.group(2))
+    if checks >= HUNTING_CHECKS and changes >= checks:
+        return detail + (
+            " -- the servo hunts (its error changes sign at most checks): a lower "
+            f"{engine}.servo_gain settles it (docs/decisions.md section 13)"
+        )
+    if checks >= HUNTING_CHECKS and changes == 0:
+        return detail + " -- the error kept its sign: the packing does not carry the target"
+    return detail
+
+
 def run_dem(scene, adapter, out_dir: Path, *, progress: bool | None = None) -> Path:
     """Export, run under the time limit, parse, recompute, write the run dir atomically."""
     from gem.core.packing import read_packing
@@ -294,7 +320,11 @@ def run_dem(scene, adapter, out_dir: Path, *, progress: bool | None = None) -> P
         meta.update(raw.extra_meta)
         meta.update(
             end_reason=raw.end_reason,
-            end_detail=raw.end_detail,
+            end_detail=(
+                servo_diagnosis(raw.end_detail, adapter.NAME)
+                if raw.end_reason == "stage_not_reached"
+                else raw.end_detail
+            ),
             exit_status=0,
             end_time=now_iso(),
             wall_s=wall,

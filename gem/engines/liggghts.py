@@ -623,30 +623,6 @@ def _stage_wall_times(log_text: str) -> tuple[dict, dict]:
     return out, {"loop_time_s": loop, "log_wall_span_s": span, "wall_scale": scale}
 
 
-SERVO_SIGN_CHANGES = re.compile(r"servo error sign changes (\d+) in ([\d.]+) checks")
-HUNTING_CHECKS = 20  # checks a stage must have run before its sign changes say anything
-
-
-def servo_diagnosis(detail: str) -> str:
-    """The deck's stage_not_reached detail, with what its servo did: an error that changed
-    sign about once a check or more (summed over the axes the servo holds) is a servo that
-    hunts — random1k at gain 1: 1497 sign changes in 500 checks — and the remedy is a
-    lower gain (docs/decisions.md §13). At a peak the error keeps its sign (fcc14
-    μσ = −1 and −0.5: none in 10 000 checks): the packing cannot carry the target."""
-    m = SERVO_SIGN_CHANGES.search(detail)
-    if not m:
-        return detail
-    changes, checks = int(m.group(1)), float(m.group(2))
-    if checks >= HUNTING_CHECKS and changes >= checks:
-        return detail + (
-            " -- the servo hunts (its error changes sign at most checks): a lower "
-            "liggghts.servo_gain settles it (docs/decisions.md section 13)"
-        )
-    if checks >= HUNTING_CHECKS and changes == 0:
-        return detail + " -- the error kept its sign: the packing does not carry the target"
-    return detail
-
-
 def parse(work_dir: Path):
     """``raw/`` + ``end_reason.txt`` + the log -> :class:`gem.engines.dem.RawRun`."""
     from gem.engines.dem import RawRun, LOG_NAME as HARNESS_LOG
@@ -669,8 +645,6 @@ def parse(work_dir: Path):
         )
     end_text = end_path.read_text().strip()
     reason, _, detail = end_text.partition(" ")
-    if reason == "stage_not_reached":
-        detail = servo_diagnosis(detail)
     if reason == "running":
         raise EngineError(
             "the LIGGGHTS deck stopped inside its stage loop (end_reason.txt still says 'running')",

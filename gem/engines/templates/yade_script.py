@@ -265,6 +265,8 @@ E_START = [0.0, 0.0, 0.0]      # strain at the start of the stage (strain drive)
 STAGE_IX = 0                   # index into STAGES
 STAGE_ITER0 = 0                # O.iter at which the current stage started
 STAGE_CHECKS = 0
+SIGN_CHANGES = 0               # of the servo's stress error in this stage (end detail)
+PREV_ERR = [0.0, 0.0, 0.0]
 EZ_BASE = 0.0                  # E_z at the end of the last stress-controlled stage
 N_RECORDED = 0
 END = {"end_reason": None, "end_detail": None}
@@ -361,6 +363,7 @@ def check():
 
 def _check():
     global STAGE_IX, STAGE_ITER0, STAGE_CHECKS, N_RECORDED, E_START, EZ_BASE
+    global SIGN_CHANGES, PREV_ERR
     if END["end_reason"] is not None or ERROR:
         O.pause()
         return
@@ -390,6 +393,7 @@ def _check():
         STAGE_IX += 1
         STAGE_ITER0 = O.iter
         STAGE_CHECKS = 0
+        SIGN_CHANGES, PREV_ERR = 0, [0.0, 0.0, 0.0]
         E_START = list(E)
         if STAGE_IX >= len(STAGES):
             end_path(END_OF_TABLE, "all %d stages reached" % len(STAGES))
@@ -400,8 +404,9 @@ def _check():
         write_stage_row(row, s, unb, steps, False)
         terr = ("max |sigma - T| = %.3g" % max(abs(s[j] - row[2 + j]) for j in axes)) if DRIVE == "stress" else ""
         unb_txt = ("%.3g" % unb) if math.isfinite(unb) else "undefined (no contact carries force)"
-        end_path("stage_not_reached", "stage %d: unbalanced %s, %s after %d steps"
-                 % (row[0], unb_txt, terr, steps))
+        end_path("stage_not_reached", "stage %d: unbalanced %s, %s after %d steps; "
+                 "servo error sign changes %d in %d checks"
+                 % (row[0], unb_txt, terr, steps, SIGN_CHANGES, STAGE_CHECKS))
         return
     if time.time() - T_START > TIME_LIMIT:
         write_stage_row(row, s, unb, steps, False)
@@ -413,6 +418,9 @@ def _check():
         T = row[2:5]
         axes = (0, 1) if row[5] else (0, 1, 2)
         for j in axes:
+            if (T[j] - s[j]) * PREV_ERR[j] < 0:
+                SIGN_CHANGES += 1
+            PREV_ERR[j] = T[j] - s[j]
             E[j] += S["servo_gain"] * (T[j] - s[j]) / M_SERVO
         if row[5]:
             E[2] = EZ_BASE + row[6]

@@ -8,7 +8,7 @@
 # contact:    kn = 142.2, kt = 99.54, friction = 25.0 deg
 # loading:    {"p0": 5.0, "iso_increment": 0.06, "path": "constant_p", "mu_sigma": -0.5, "increment": 0.06, "max_stages": 2000, "control": "stress", "strain_increment": 0.0}
 # settings:   [yade] {"damping": 0.8, "timestep_factor": 0.2, "unbalanced_tol": 0.0001, "stress_tol": 0.0001, "servo_gain": 1.0, "check_interval": 50, "max_steps_per_stage": 200000, "max_strain": 0.2, "density": 2.65, "density_scaling": false, "timeout_s": 3600.0, "slip_eps": 0.001, "servo_modulus": 0.0, "progress_every": 50}
-# written by: gem-workbench 0.1.0 (gemwb export --engine yade), 2026-12-15T18:30:07+00:00
+# written by: gem-workbench 0.1.0 (gemwb export --engine yade), 2026-12-24T01:58:46+00:00
 #  Run:     yade -n -x yade_script.py        (working directory = this folder)
 #  Reads:   the packing CSV beside it (columns id,x,y,z,radius,role)
 #  Writes:  raw/stages.csv, raw/contacts.csv, raw/positions.csv, raw/end.json
@@ -102,7 +102,7 @@ END_OF_TABLE = 'path_complete'   # end_reason when every stage was reached
 # numbers computed once for every DEM engine (gem.engines.dem.derived_settings)
 DT = 5.048698018969931e-05   # timestep = timestep_factor * DT_CRIT
 DT_CRIT = 0.00025243490094849653   # sqrt(2 m_min / max(KN, 3.5 KT))
-M_MIN = 1.1100294042683935e-05   # lightest free sphere
+M_MIN = 1.1100294042683936e-05   # lightest free sphere
 SERVO_MODULUS = 30165.175285418118   # servo M
 SERVO_MODULUS_SOURCE = 'largest eigenvalue of the affine stiffness of 36 touching pairs'
 SPHERE_MASS = None   # density scaling: every sphere's mass (None: off)
@@ -271,6 +271,8 @@ E_START = [0.0, 0.0, 0.0]      # strain at the start of the stage (strain drive)
 STAGE_IX = 0                   # index into STAGES
 STAGE_ITER0 = 0                # O.iter at which the current stage started
 STAGE_CHECKS = 0
+SIGN_CHANGES = 0               # of the servo's stress error in this stage (end detail)
+PREV_ERR = [0.0, 0.0, 0.0]
 EZ_BASE = 0.0                  # E_z at the end of the last stress-controlled stage
 N_RECORDED = 0
 END = {"end_reason": None, "end_detail": None}
@@ -367,6 +369,7 @@ def check():
 
 def _check():
     global STAGE_IX, STAGE_ITER0, STAGE_CHECKS, N_RECORDED, E_START, EZ_BASE
+    global SIGN_CHANGES, PREV_ERR
     if END["end_reason"] is not None or ERROR:
         O.pause()
         return
@@ -396,6 +399,7 @@ def _check():
         STAGE_IX += 1
         STAGE_ITER0 = O.iter
         STAGE_CHECKS = 0
+        SIGN_CHANGES, PREV_ERR = 0, [0.0, 0.0, 0.0]
         E_START = list(E)
         if STAGE_IX >= len(STAGES):
             end_path(END_OF_TABLE, "all %d stages reached" % len(STAGES))
@@ -406,8 +410,9 @@ def _check():
         write_stage_row(row, s, unb, steps, False)
         terr = ("max |sigma - T| = %.3g" % max(abs(s[j] - row[2 + j]) for j in axes)) if DRIVE == "stress" else ""
         unb_txt = ("%.3g" % unb) if math.isfinite(unb) else "undefined (no contact carries force)"
-        end_path("stage_not_reached", "stage %d: unbalanced %s, %s after %d steps"
-                 % (row[0], unb_txt, terr, steps))
+        end_path("stage_not_reached", "stage %d: unbalanced %s, %s after %d steps; "
+                 "servo error sign changes %d in %d checks"
+                 % (row[0], unb_txt, terr, steps, SIGN_CHANGES, STAGE_CHECKS))
         return
     if time.time() - T_START > TIME_LIMIT:
         write_stage_row(row, s, unb, steps, False)
@@ -419,6 +424,9 @@ def _check():
         T = row[2:5]
         axes = (0, 1) if row[5] else (0, 1, 2)
         for j in axes:
+            if (T[j] - s[j]) * PREV_ERR[j] < 0:
+                SIGN_CHANGES += 1
+            PREV_ERR[j] = T[j] - s[j]
             E[j] += S["servo_gain"] * (T[j] - s[j]) / M_SERVO
         if row[5]:
             E[2] = EZ_BASE + row[6]
