@@ -97,6 +97,9 @@ def test_unknown_table_key(tmp_path):
 def test_missing_packing_file(tmp_path):
     with pytest.raises(BadInput, match=r"packing\.file = 'nope\.csv': packing file does not exist"):
         load_scene(write(tmp_path, GOOD.replace('"p.csv"', '"nope.csv"')))
+    (tmp_path / "adir").mkdir()  # a directory where the file should be: said so
+    with pytest.raises(BadInput, match=r"packing\.file = 'adir': packing file is a directory"):
+        load_scene(write(tmp_path, GOOD.replace('"p.csv"', '"adir"')))
 
 
 def test_invalid_toml(tmp_path):

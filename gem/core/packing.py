@@ -230,7 +230,8 @@ def read_packing(path, *, touch_tol: float = 1e-9) -> Packing:
     """Read and validate a packing CSV; raises BadInput naming the file, row and value."""
     path = Path(path)
     if not path.is_file():
-        raise BadInput("packing file does not exist", file=path)
+        what = "is a directory" if path.is_dir() else "does not exist"
+        raise BadInput(f"packing file {what}", file=path)
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:

@@ -506,7 +506,9 @@ def scene_from_dict(raw: dict, source: Path, overrides=(), packing=None) -> Scen
     )
     if packing is None and not scene.packing_path.is_file():
         raise BadInput(
-            "packing file does not exist",
+            "packing file is a directory"
+            if scene.packing_path.is_dir()
+            else "packing file does not exist",
             file=source,
             key="packing.file",
             value=resolved["packing"]["file"],
