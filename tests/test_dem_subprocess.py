@@ -91,8 +91,6 @@ def test_a_hung_engine_is_killed_at_its_time_limit_with_its_log(tmp_path):
     the log's tail in the error; every process of the group gone."""
     from pathlib import Path
 
-    import pytest
-
     from gem.core.errors import EngineError
     from gem.engines.dem import run_subprocess
 
@@ -115,8 +113,6 @@ def test_a_crashed_engine_is_an_engine_error_with_its_log(tmp_path):
     """Problem: an "engine" writes an error message and exits with status 3. Expected:
     EngineError "<name> exited with status 3" carrying the message in its log tail."""
     from pathlib import Path
-
-    import pytest
 
     from gem.core.errors import EngineError
     from gem.engines.dem import run_subprocess

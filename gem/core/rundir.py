@@ -87,20 +87,27 @@ def stage_columns(stages: pd.DataFrame) -> list[str]:
     return cols + [c for c in stages.columns if c not in cols]
 
 
-def _check_finite(df: pd.DataFrame, what: str) -> None:
-    """No NaN or inf in a numeric column (but MAY_BE_EMPTY): names the first column, in
-    column order, and its first bad row. One block of all the numeric columns at once
-    (select_dtypes keeps their order; column by column, or a list of names, pandas'
-    indexing took 1 ms a table, a tenth of a small run)."""
+def _first_non_finite(df: pd.DataFrame) -> tuple[str, int] | None:
+    """The first NaN or inf in a numeric column (but MAY_BE_EMPTY) as (column, row): the
+    first such column in column order, its first bad row. One block of all the numeric
+    columns at once (select_dtypes keeps their order; column by column, or a list of
+    names, pandas' indexing took 1 ms a table, a tenth of a small run)."""
     numeric = df.select_dtypes(include="number")
     if not numeric.shape[1] or not len(df):
-        return
+        return None
     bad = ~np.isfinite(numeric.to_numpy(dtype=float))
     bad[:, numeric.columns.isin(list(MAY_BE_EMPTY))] = False
-    if bad.any():
-        j = int(np.flatnonzero(bad.any(axis=0))[0])
-        row = int(np.flatnonzero(bad[:, j])[0])
-        raise ValueError(f"refusing to write non-finite {what}.{numeric.columns[j]} at row {row}")
+    if not bad.any():
+        return None
+    j = int(np.flatnonzero(bad.any(axis=0))[0])
+    return str(numeric.columns[j]), int(np.flatnonzero(bad[:, j])[0])
+
+
+def _check_finite(df: pd.DataFrame, what: str) -> None:
+    """No NaN or inf in a numeric column (but MAY_BE_EMPTY) of a table to be written."""
+    hit = _first_non_finite(df)
+    if hit is not None:
+        raise ValueError(f"refusing to write non-finite {what}.{hit[0]} at row {hit[1]}")
 
 
 def _json_default(o):
@@ -238,9 +245,8 @@ def read_stages(file) -> pd.DataFrame:
             raise BadInput("missing column", file=file, key=col)
     if not len(stages):
         return stages
-    for col in columns:
-        if col == "phase":
-            continue
+    numbers = [c for c in columns if c != "phase"]
+    for col in numbers:
         values = stages[col]
         if not pd.api.types.is_numeric_dtype(values):
             bad = pd.to_numeric(values, errors="coerce").isna() & values.notna()
@@ -248,17 +254,15 @@ def read_stages(file) -> pd.DataFrame:
             raise BadInput(
                 "not a number", file=file, key=f"{col} at row {row}", value=values.iloc[row]
             )
-        if col in MAY_BE_EMPTY:
-            continue
-        finite = np.isfinite(values.to_numpy(dtype=float))
-        if not finite.all():
-            row = int(np.flatnonzero(~finite)[0])
-            raise BadInput(
-                "not finite (a run never writes NaN or inf)",
-                file=file,
-                key=f"{col} at row {row}",
-                value=float(values.iloc[row]),
-            )
+    hit = _first_non_finite(stages[numbers])  # the check write_run made (_check_finite)
+    if hit is not None:
+        col, row = hit
+        raise BadInput(
+            "not finite (a run never writes NaN or inf)",
+            file=file,
+            key=f"{col} at row {row}",
+            value=float(stages[col].iloc[row]),
+        )
     return stages
 
 
