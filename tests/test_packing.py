@@ -152,6 +152,22 @@ def test_bad_role_and_ids(tmp_path):
         read_packing(bad(tmp_path, rows))
 
 
+@pytest.mark.parametrize("name", ["fcc14", "random141", "random1k", "fcc_block"])
+def test_parse_fast_path_equals_row_by_row(name):
+    """The packing reader's one-pass parse of the committed CSVs gives exactly the values
+    of the row-by-row loop that reports bad rows (same int/float conversions)."""
+    from gem.core.packing import _parse_rows, _parse_rows_checked
+
+    path = ROOT / "reference_runs" / "packings" / f"{name}.csv"
+    rows = [ln for ln in path.read_text().splitlines() if ln.strip()][1:]
+    fast, slow = _parse_rows(rows), _parse_rows_checked(path, rows)
+    assert fast[0] == slow[0] and fast[3] == slow[3]
+    assert np.array_equal(fast[1], np.array(slow[1])) and np.array_equal(fast[2], slow[2])
+    spaced = [" , ".join(c.strip() for c in row.split(",")) for row in rows]
+    again = _parse_rows(spaced)
+    assert np.array_equal(again[1], fast[1]) and again[3] == fast[3]
+
+
 def test_rattlers_detected():
     """fcc14 plus an internal sphere floating in a corner of the cell: a rattler (0 contacts);
     the same cell's face spheres (8 contacts each, not in one hemisphere) are not."""

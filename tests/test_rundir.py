@@ -132,3 +132,41 @@ def test_a_run_without_stages_still_reads(tmp_path):
     stages, contacts = tables()
     run_dir = write_run(tmp_path / "r", stages.iloc[:0], contacts.iloc[:0], {"engine": "gem"})
     assert len(read_run(run_dir).stages) == 0
+
+
+def committed_stage_files():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    return sorted(root.glob("reference_runs/runs/**/stages.csv")) + sorted(
+        root.glob("reports/verify/**/stages.csv")
+    )
+
+
+def test_stages_csv_is_pandas_to_csv_byte_for_byte():
+    """The writer's own CSV text equals ``DataFrame.to_csv(index=False, float_format="%.17g",
+    na_rep="")`` on every committed stages table (GEM, YADE, LIGGGHTS) and on tables with
+    -0.0, NaN, subnormals, booleans, float32, text that pandas must quote and no rows."""
+    from gem.core.rundir import FLOAT_FORMAT, stages_csv_text, table_columns
+
+    def pandas_text(df):
+        return df.to_csv(index=False, float_format=FLOAT_FORMAT, na_rep="")
+
+    files = committed_stage_files()
+    assert len(files) > 20
+    for f in files:
+        df = pd.read_csv(f)
+        assert stages_csv_text(table_columns(df)) == pandas_text(df), f
+    odd = pd.DataFrame(
+        {
+            "a": [1.0, -0.0, np.nan, 1e-300, 5e-324, 1e300, 0.1],
+            "b": np.arange(7),
+            "c": [True, False] * 3 + [True],
+            "d": list("xyzwvut"),
+            "e": np.full(7, np.nan),
+            "f": np.array([0.1] * 7, np.float32),
+        }
+    )
+    quoted = odd.assign(d=["x,y", "", 'q"', None, "v", "line\nbreak", "t"])
+    for df in (odd, quoted, odd.iloc[:0], pd.DataFrame(columns=["a", "b"])):
+        assert stages_csv_text(table_columns(df)) == pandas_text(df)

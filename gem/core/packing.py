@@ -247,8 +247,51 @@ def read_packing(path, *, touch_tol: float = 1e-9) -> Packing:
             key="header",
             value=lines[0] if lines else "",
         )
+    parsed = _parse_rows(lines[1:])
+    if parsed is not None:
+        ids, pos, rad, bnd = parsed
+    else:
+        ids, pos, rad, bnd = _parse_rows_checked(path, lines[1:])
+    if ids != list(range(len(ids))):
+        raise BadInput("ids must be 0..N-1 in order", file=path, key="id", value=ids[:5])
+    p = Packing(
+        pos=np.array(pos, float).reshape(-1, 3),
+        radius=np.array(rad, float),
+        boundary=np.array(bnd, bool),
+        source=str(path),
+    )
+    validate(p, path, touch_tol=touch_tol)
+    return p
+
+
+def _parse_rows(rows):
+    """The data rows of a packing CSV as (ids, positions, radii, boundary flags), or None if
+    any row is not six cells of an integer, four finite numbers (radius > 0) and a role:
+    then :func:`_parse_rows_checked` finds the first bad one and says why. The same
+    ``int``/``float`` conversions as that loop, a row at a time in C (the loop took 0.8 ms
+    for random141's 141 rows, a sixtieth of a coarse run)."""
+    cells = [row.split(",") for row in rows]
+    if any(len(c) != 6 for c in cells):
+        return None
+    try:
+        ids = [int(c[0]) for c in cells]
+        values = np.array([(float(c[1]), float(c[2]), float(c[3]), float(c[4])) for c in cells])
+    except ValueError:
+        return None
+    roles = [c[5].strip() for c in cells]
+    values = values.reshape(-1, 4)
+    if not (np.isfinite(values).all() and (values[:, 3] > 0).all()):
+        return None
+    if not all(r in ROLES for r in roles):
+        return None
+    return ids, values[:, :3], values[:, 3], [r == "boundary" for r in roles]
+
+
+def _parse_rows_checked(path, rows):
+    """The data rows of a packing CSV, row by row: the first bad one is :class:`BadInput`
+    naming its line and value."""
     ids, pos, rad, bnd = [], [], [], []
-    for lineno, line in enumerate(lines[1:], start=2):
+    for lineno, line in enumerate(rows, start=2):
         cells = [c.strip() for c in line.split(",")]
         if len(cells) != 6:
             raise BadInput("expected 6 columns", file=path, key=f"line {lineno}", value=line)
@@ -277,16 +320,7 @@ def read_packing(path, *, touch_tol: float = 1e-9) -> Packing:
         pos.append((x, y, z))
         rad.append(r)
         bnd.append(cells[5] == "boundary")
-    if ids != list(range(len(ids))):
-        raise BadInput("ids must be 0..N-1 in order", file=path, key="id", value=ids[:5])
-    p = Packing(
-        pos=np.array(pos, float).reshape(-1, 3),
-        radius=np.array(rad),
-        boundary=np.array(bnd, bool),
-        source=str(path),
-    )
-    validate(p, path, touch_tol=touch_tol)
-    return p
+    return ids, pos, rad, bnd
 
 
 # A regenerated packing against a committed one. Byte for byte where the BLAS kernels are

@@ -118,11 +118,12 @@ def records_contacts(rule: str, stage: int, n_slip_onsets: int, n_spheres: int) 
     raise ValueError(f"unknown contact recording rule {rule!r}")
 
 
-def recorded_stage_mask(rule: str, stages: pd.DataFrame, n_spheres: int) -> np.ndarray:
-    """``records_contacts`` for every row of a stages table (columns stage, n_slip_onsets)."""
-    st = stages["stage"].to_numpy(int)
+def recorded_stage_mask(rule: str, stages, n_spheres: int) -> np.ndarray:
+    """``records_contacts`` for every row of a stages table (a DataFrame or a mapping of
+    column names to arrays; columns stage, n_slip_onsets)."""
+    st = np.asarray(stages["stage"], dtype=int)
     ons = (
-        stages["n_slip_onsets"].to_numpy(int)
+        np.asarray(stages["n_slip_onsets"], dtype=int)
         if "n_slip_onsets" in stages
         else np.zeros(len(st), int)
     )

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -82,30 +83,84 @@ class Run:
         raise BadInput("the run's packing file is gone", file=resolved, key="meta.scene.packing")
 
 
-def stage_columns(stages: pd.DataFrame) -> list[str]:
-    cols = _effort_columns(stages.columns)
-    return cols + [c for c in stages.columns if c not in cols]
+def stage_columns(stages) -> list[str]:
+    """The stages table's column order: STAGE_COLUMNS, then the engine's own columns (of a
+    DataFrame or a mapping of column names to arrays)."""
+    names = list(stages.columns if isinstance(stages, pd.DataFrame) else stages)
+    cols = _effort_columns(names)
+    return cols + [c for c in names if c not in cols]
 
 
-def _first_non_finite(df: pd.DataFrame) -> tuple[str, int] | None:
-    """The first NaN or inf in a numeric column (but MAY_BE_EMPTY) as (column, row): the
-    first such column in column order, its first bad row. One block of all the numeric
-    columns at once (select_dtypes keeps their order; column by column, or a list of
-    names, pandas' indexing took 1 ms a table, a tenth of a small run)."""
-    numeric = df.select_dtypes(include="number")
-    if not numeric.shape[1] or not len(df):
-        return None
-    bad = ~np.isfinite(numeric.to_numpy(dtype=float))
-    bad[:, numeric.columns.isin(list(MAY_BE_EMPTY))] = False
-    if not bad.any():
-        return None
-    j = int(np.flatnonzero(bad.any(axis=0))[0])
-    return str(numeric.columns[j]), int(np.flatnonzero(bad[:, j])[0])
+def table_columns(table) -> dict[str, np.ndarray]:
+    """A table as {column: numpy array}, in column order: a DataFrame (numeric extension
+    columns as float64 with NaN for a missing value) or a mapping of names to arrays. The
+    writer works on these: pandas 3 takes ~20-40 µs per column access here, and a stages
+    table of 38 columns was selected, checked and written column by column several times."""
+    if not isinstance(table, pd.DataFrame):
+        return {name: np.asarray(values) for name, values in table.items()}
+    out = {}
+    for name, col in table.items():
+        dtype = col.dtype
+        if isinstance(dtype, np.dtype) or pd.api.types.is_bool_dtype(dtype):
+            out[name] = col.to_numpy()
+        elif pd.api.types.is_numeric_dtype(dtype):
+            out[name] = col.to_numpy(dtype=float, na_value=np.nan)
+        else:
+            out[name] = col.to_numpy()
+    return out
 
 
-def _check_finite(df: pd.DataFrame, what: str) -> None:
+def _n_rows(columns: dict) -> int:
+    return len(next(iter(columns.values()))) if columns else 0
+
+
+def _first_non_finite(columns: dict) -> tuple[str, int] | None:
+    """The first NaN or inf in a numeric column (but MAY_BE_EMPTY) of :func:`table_columns`
+    as (column, row): the first such column in column order, its first bad row."""
+    for name, values in columns.items():
+        if values.dtype.kind not in "fc" or name in MAY_BE_EMPTY:
+            continue
+        bad = ~np.isfinite(values)
+        if bad.any():
+            return str(name), int(np.flatnonzero(bad)[0])
+    return None
+
+
+_CSV_SPECIAL = re.compile(r'[,"\r\n]')
+
+
+def stages_csv_text(columns: dict) -> str:
+    """``pd.DataFrame(columns).to_csv(index=False, float_format=FLOAT_FORMAT, na_rep="")``,
+    byte for byte, written column by column (pandas' writer took 1.8 ms for random141's 20
+    coarse stages, a thirtieth of the whole run). Floats as FLOAT_FORMAT, NaN empty;
+    integers and booleans as ``str``; text as it is. A table pandas would quote (a text cell
+    with a comma, quote or line break, an empty one) or of another dtype goes to pandas."""
+
+    def by_pandas():
+        return pd.DataFrame(columns).to_csv(index=False, float_format=FLOAT_FORMAT, na_rep="")
+
+    special = _CSV_SPECIAL.search
+    if any(special(str(c)) for c in columns):
+        return by_pandas()
+    cells = []
+    for values in columns.values():
+        kind = values.dtype.kind
+        if kind == "f":
+            cells.append(["" if v != v else FLOAT_FORMAT % v for v in values.tolist()])
+        elif kind in "iub":
+            cells.append([str(v) for v in values.tolist()])
+        elif kind == "O" and all(type(v) is str and v and not special(v) for v in values):
+            cells.append(values.tolist())
+        else:
+            return by_pandas()
+    lines = [",".join(map(str, columns))]
+    lines += [",".join(row) for row in zip(*cells)]
+    return "\n".join(lines) + "\n"
+
+
+def _check_finite(columns: dict, what: str) -> None:
     """No NaN or inf in a numeric column (but MAY_BE_EMPTY) of a table to be written."""
-    hit = _first_non_finite(df)
+    hit = _first_non_finite(columns)
     if hit is not None:
         raise ValueError(f"refusing to write non-finite {what}.{hit[0]} at row {hit[1]}")
 
@@ -142,21 +197,24 @@ def is_run_dir(path) -> bool:
     return path.is_dir() and all((path / name).is_file() for name in RUN_MARKERS)
 
 
-def select_contacts(stages: pd.DataFrame, contacts: pd.DataFrame, meta: dict):
+def select_contacts(stages, contacts, meta: dict):
     """Keep the contacts of the stages the scene's ``output.contacts`` rule records.
 
-    The rule and the sphere count come from ``meta`` (``scene.output.contacts``,
-    ``n_spheres``, both written by every engine); without them everything is kept.
+    ``stages`` and ``contacts``: :func:`table_columns` dicts. The rule and the sphere count
+    come from ``meta`` (``scene.output.contacts``, ``n_spheres``, both written by every
+    engine); without them everything is kept.
     Returns (contacts, the ``contacts_recorded`` entry for meta.json or None).
     """
     rule = (meta.get("scene") or {}).get("output", {}).get("contacts")
     n_spheres = meta.get("n_spheres")
     if rule is None or n_spheres is None:
         return contacts, None
-    mask = recorded_stage_mask(rule, stages, int(n_spheres)) if len(stages) else np.zeros(0, bool)
-    kept = stages["stage"].to_numpy(int)[mask] if len(stages) else np.zeros(0, int)
-    if len(contacts) and not mask.all():
-        contacts = contacts[np.isin(contacts["stage"].to_numpy(int), kept)]
+    n = _n_rows(stages)
+    mask = recorded_stage_mask(rule, stages, int(n_spheres)) if n else np.zeros(0, bool)
+    kept = np.asarray(stages["stage"], dtype=int)[mask] if n else np.zeros(0, int)
+    if _n_rows(contacts) and not mask.all():
+        rows = np.isin(np.asarray(contacts["stage"], dtype=int), kept)
+        contacts = {name: values[rows] for name, values in contacts.items()}
     info = {
         "rule": rule,
         "resolved": resolve_contact_rule(rule, int(n_spheres)),
@@ -166,8 +224,9 @@ def select_contacts(stages: pd.DataFrame, contacts: pd.DataFrame, meta: dict):
     return contacts, info
 
 
-def write_contacts(contacts: pd.DataFrame, path) -> None:
-    """The contacts table as Parquet: int64 ids/flags, float64 values, zstd, no index.
+def write_contacts(contacts, path) -> None:
+    """The contacts table (a DataFrame or :func:`table_columns` dict) as Parquet: int64
+    ids/flags, float64 values, zstd, no index.
 
     Same data, same bytes (no timestamps in Parquet metadata), so regression diffs of
     identical runs stay quiet.
@@ -178,7 +237,7 @@ def write_contacts(contacts: pd.DataFrame, path) -> None:
     cols = {}
     for c in CONTACT_COLUMNS:
         dtype = np.int64 if c in INT_CONTACT_COLUMNS else np.float64
-        cols[c] = pa.array(np.asarray(contacts[c].to_numpy(), dtype=dtype))
+        cols[c] = pa.array(np.asarray(contacts[c], dtype=dtype))
     floats = [c for c in CONTACT_COLUMNS if c not in INT_CONTACT_COLUMNS]
     # float64 mantissas barely compress as they are; split into byte streams (exponent
     # bytes together) they do: random141's GEM contacts 12.3 MB instead of 18.2 MB
@@ -254,7 +313,7 @@ def read_stages(file) -> pd.DataFrame:
             raise BadInput(
                 "not a number", file=file, key=f"{col} at row {row}", value=values.iloc[row]
             )
-    hit = _first_non_finite(stages[numbers])  # the check write_run made (_check_finite)
+    hit = _first_non_finite(table_columns(stages[numbers]))  # write_run's _check_finite
     if hit is not None:
         col, row = hit
         raise BadInput(
@@ -294,10 +353,9 @@ def probe_writable(path) -> None:
             raise BadInput(f"cannot be written: {exc.strerror} in {where}", file=path) from None
 
 
-def write_run(
-    out_dir, stages: pd.DataFrame, contacts: pd.DataFrame, meta: dict, files: dict | None = None
-) -> Path:
-    """Write a complete run directory atomically; ``files`` maps names to Paths or text/bytes.
+def write_run(out_dir, stages, contacts, meta: dict, files: dict | None = None) -> Path:
+    """Write a complete run directory atomically; ``stages`` and ``contacts`` are DataFrames
+    or mappings of column names to arrays, ``files`` maps names to Paths or text/bytes.
     An existing ``out_dir`` is replaced only if it is a run directory (:func:`is_run_dir`);
     whether replacing is wanted at all is the caller's decision (``gemwb run --overwrite``)."""
     out_dir = Path(out_dir).resolve()
@@ -306,12 +364,16 @@ def write_run(
 
         raise BadInput("exists and is not a run directory: not replaced", file=out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    stages = (
-        stages[stage_columns(stages)]
-        if len(stages)
-        else pd.DataFrame(columns=stage_columns(stages))
-    )
-    contacts = contacts[CONTACT_COLUMNS] if len(contacts) else pd.DataFrame(columns=CONTACT_COLUMNS)
+    stages, contacts = table_columns(stages), table_columns(contacts)
+    empty = np.zeros(0, object)  # a table without rows: its header only
+    if _n_rows(stages):
+        stages = {c: stages[c] for c in stage_columns(stages)}
+    else:
+        stages = dict.fromkeys(stage_columns(stages), empty)
+    if _n_rows(contacts):
+        contacts = {c: contacts[c] for c in CONTACT_COLUMNS}
+    else:
+        contacts = dict.fromkeys(CONTACT_COLUMNS, empty)
     contacts, recording = select_contacts(stages, contacts, meta)
     if recording is not None:
         meta = dict(meta, contacts_recorded=recording)
@@ -321,7 +383,7 @@ def write_run(
     _finite_json(meta_json)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:
-        stages.to_csv(tmp / "stages.csv", index=False, float_format=FLOAT_FORMAT, na_rep="")
+        (tmp / "stages.csv").write_text(stages_csv_text(stages), encoding="utf-8")
         write_contacts(contacts, tmp / CONTACTS_FILE)
         (tmp / "meta.json").write_text(json.dumps(meta_json, indent=2, sort_keys=True) + "\n")
         for name, content in (files or {}).items():

@@ -127,12 +127,14 @@ def solver_targets(targets) -> list[StageTarget]:
     ]
 
 
-def scene_path(scene, packing, targets, ws=None):
-    """Run the solver on a scene: yields (StageOutcome, Model) per stage (used by the tests)."""
-    model = solver_model(scene, packing)
+def scene_path(scene, packing, targets, ws=None, model=None, settings=None):
+    """Run the solver on a scene: yields (StageOutcome, Model) per stage (used by the tests).
+    ``model`` and ``settings``: those of ``ws`` when the caller made it (built once)."""
+    model = model or solver_model(scene, packing)
     frozen = np.zeros(packing.n, bool)
     frozen[packing.rattlers] = True
-    for out in run_path(model, solver_settings(scene), solver_targets(targets), frozen, ws):
+    settings = settings or solver_settings(scene)
+    for out in run_path(model, settings, solver_targets(targets), frozen, ws):
         yield out, model
 
 
@@ -148,6 +150,13 @@ def end_of_path(scene, targets, last_ok: int) -> tuple[str, str]:
 
 def simulate(scene, *, progress: bool | None = None):
     """Run the scene; returns (stages DataFrame, contacts DataFrame, meta dict)."""
+    stages, contacts, meta = simulate_tables(scene, progress=progress)
+    return pd.DataFrame(stages), pd.DataFrame(contacts, columns=records.CONTACT_COLUMNS), meta
+
+
+def simulate_tables(scene, *, progress: bool | None = None):
+    """:func:`simulate` with the stages and contacts as {column: array} (the run writer
+    takes them as they are: no DataFrame between the solver and the files)."""
     from gem.solver.path import make_workspace
 
     # the clock includes reading and validating the packing, as a DEM engine's includes its
@@ -171,7 +180,7 @@ def simulate(scene, *, progress: bool | None = None):
     frozen[packing.rattlers] = True
     ws = make_workspace(model, settings, frozen)
     detached_spans: list[dict] = []  # runs of stages with the same detached spheres
-    for out, model in scene_path(scene, packing, targets, ws):
+    for out, model in scene_path(scene, packing, targets, ws, model, settings):
         total_iterations += out.iterations
         if not out.converged and not rows and ws.closing_strain is not None:
             end_reason = "no_equilibrium"
@@ -188,7 +197,7 @@ def simulate(scene, *, progress: bool | None = None):
                     f" reached at stage {out.stage}"
                 )
             end_reason, end_info = out.end or ("no_equilibrium", {})
-            ratio = float(stage_table(rows[-1:])["stress_ratio"].iloc[0]) if rows else 0.0
+            ratio = float(stage_columns(rows[-1:])["stress_ratio"][0]) if rows else 0.0
             tangent = end_info.get("tangent_ratio"), end_info.get("tangent_ratio_next")
             end_detail = (
                 f"stage {out.stage} ({out.phase}) has no equilibrium after {out.substeps} "
@@ -257,15 +266,15 @@ def simulate(scene, *, progress: bool | None = None):
         bar.close()
     if end_reason is None:
         end_reason, end_detail = end_of_path(scene, targets, rows[-1]["stage"] if rows else 0)
-    stages = stage_table(rows)
-    if len(stages):  # mixed control: stages are matched by target_ez (as in the DEM runs)
-        at = np.searchsorted(targets["stage"].to_numpy(), stages["stage"].to_numpy())
+    stages = stage_columns(rows)
+    if rows:  # mixed control: stages are matched by target_ez (as in the DEM runs)
+        at = np.searchsorted(targets["stage"].to_numpy(), stages["stage"])
         stages["control"] = targets["control"].to_numpy()[at]
         stages["target_ez"] = targets["target_ez"].to_numpy(float)[at]
     contacts = (
-        pd.DataFrame({k: np.concatenate([t[k] for t in tables]) for k in records.CONTACT_COLUMNS})
+        {k: np.concatenate([t[k] for t in tables]) for k in records.CONTACT_COLUMNS}
         if tables
-        else pd.DataFrame(columns=records.CONTACT_COLUMNS)
+        else {}
     )
     settings_meta = dict(scene.data["gem"], linear_solver=ws.linear.kind)
     meta = base_meta(scene, NAME, version(), settings_meta)
@@ -330,11 +339,11 @@ EXTRA_COLUMNS = (
 )
 
 
-def stage_table(rows: list[dict]) -> pd.DataFrame:
-    """stages.csv of the stages' raw records (:func:`simulate`), the invariants evaluated
-    once over the path (records.stage_columns), then GEM's own columns."""
+def stage_columns(rows: list[dict]) -> dict:
+    """stages.csv's columns of the stages' raw records (:func:`simulate`), the invariants
+    evaluated once over the path (records.stage_columns), then GEM's own columns."""
     if not rows:
-        return pd.DataFrame()
+        return {}
     names = ("stage", "phase", "targets", "sigma", "strain", "volume", "n_contacts")
     names += ("n_sliding", "n_slip_onsets", "effort", "residual", "wall_s")
     cols = records.stage_columns(
@@ -342,12 +351,12 @@ def stage_table(rows: list[dict]) -> pd.DataFrame:
         converged=True,
         effort_name="iterations",
     )
-    cols.update({k: [r[k] for r in rows] for k in EXTRA_COLUMNS})
-    return pd.DataFrame(cols)
+    cols.update({k: np.array([r[k] for r in rows]) for k in EXTRA_COLUMNS})
+    return cols
 
 
 def run_to_dir(scene, out_dir: Path, *, progress: bool | None = None) -> Path:
-    stages, contacts, meta = simulate(scene, progress=progress)
+    stages, contacts, meta = simulate_tables(scene, progress=progress)
     # the packing travels with the run (as in the DEM run directories): Run.packing() works
     # on the directory read back later, whatever became of the scene's file
     return write_run(out_dir, stages, contacts, meta, files={"packing.csv": scene.packing_path})
