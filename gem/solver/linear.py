@@ -167,7 +167,7 @@ class LinearSolver:
             # LAPACK directly: scipy.linalg.lu_factor / lu_solve add 60 µs of argument
             # checks per call, twice a back-substitution of random141's 201 unknowns
             lu, piv, info = lapack.dgetrf(J)
-            if info < 0 or not np.all(np.isfinite(lu)) or np.any(np.diag(lu) == 0.0):
+            if info < 0 or not np.isfinite(lu).all() or (lu.diagonal() == 0.0).any():
                 return None
             return lu, piv
         if self.kind == "pardiso":

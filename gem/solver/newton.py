@@ -27,6 +27,7 @@ The solver returns the last state, so the caller never recomputes it.
 from __future__ import annotations
 
 import functools
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -119,7 +120,15 @@ def backtrack(problem, z, dz, r: float, settings: NewtonSettings, resume: int = 
     zero step would stall Newton; this one may cross a status change and recover, or run
     away — a strain jump, which the problem's stop_reason reports). Returns (α, the state
     at z + α dz, k)."""
-    k, fallback = 0, None
+    trial = problem.evaluate(z + dz)
+    if trial.norm < r:
+        return 1.0, trial, 0
+    first = max(1, resume - 1)
+    if hasattr(problem, "line_search"):  # the halvings compiled (the same trial points)
+        return problem.line_search(
+            z, dz, r, first, settings.line_search_halvings, settings.fallback_halvings
+        )
+    k, fallback = first, (1.0, trial) if settings.fallback_halvings == 0 else None
     while k < settings.line_search_halvings:
         alpha = 0.5**k
         trial = problem.evaluate(z + alpha * dz)
@@ -127,7 +136,7 @@ def backtrack(problem, z, dz, r: float, settings: NewtonSettings, resume: int = 
             return alpha, trial, k
         if k == settings.fallback_halvings:
             fallback = (alpha, trial)
-        k = max(k + 1, resume - 1) if k == 0 else k + 1
+        k += 1
     if fallback is None:  # resumed below it: evaluate the fallback point itself
         alpha = 0.5**settings.fallback_halvings
         fallback = (alpha, problem.evaluate(z + alpha * dz))
@@ -145,7 +154,7 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
     while True:
         r = state.norm
         history.append(float(r))
-        if not np.isfinite(r):
+        if not math.isfinite(r):
             return NewtonResult(False, z, state, it, r, "non-finite residual", first, history)
         if r <= settings.tolerance:
             return NewtonResult(True, z, state, it, r, "", first, history)
@@ -189,7 +198,7 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
             else:
                 rtol = linear_rtol(history, settings.tolerance, linear)
                 dz = linear.solve_again(-state.residual, rtol)
-                if dz is not None and np.all(np.isfinite(dz)):
+                if dz is not None and np.isfinite(dz).all():
                     dz = problem.limit_step(z, dz)
                     trial = problem.evaluate(z + dz)
                     if trial.norm <= settings.contraction * r:
@@ -211,7 +220,7 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
         else:
             linear.key = key
             dz = linear.solve(J, -state.residual)
-        if dz is None or not np.all(np.isfinite(dz)):
+        if dz is None or not np.isfinite(dz).all():
             return NewtonResult(False, z, state, it, r, "singular stiffness", first, history)
         dz = problem.limit_step(z, dz)
         if first is None:

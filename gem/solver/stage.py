@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gem.solver import assembly, kinematics, modified_newton, newton, residual
+from gem.solver import assembly, kinematics, line_search, modified_newton, newton, residual
 from gem.solver.linear import LinearSolver
 from gem.solver.settings import Settings
 
@@ -134,7 +134,7 @@ class Workspace:
         if self._u_built is None:
             return False
         skin = (settings.candidate_margin - model.law.touch_tol) * model.radius.min()
-        moved = np.max(np.abs(u - self._u_built)) * np.sqrt(3.0) if len(u) else 0.0
+        moved = np.abs(u - self._u_built).max() * np.sqrt(3.0) if len(u) else 0.0
         return bool(moved < 0.9 * skin)
 
     def set_frozen(self, frozen: np.ndarray) -> None:
@@ -204,11 +204,11 @@ def weights(model: Model, strain, small: bool):
     """W_k with σ_kk = Q_k / W_k, and dW_k/dε_j."""
     if small:
         return np.full(3, model.volume0), np.zeros((3, 3))
-    one = 1.0 - strain
-    W = model.volume0 * np.array([one[1] * one[2], one[0] * one[2], one[0] * one[1]])
-    dW = -model.volume0 * np.array(
-        [[0.0, one[2], one[1]], [one[2], 0.0, one[0]], [one[1], one[0], 0.0]]
-    )
+    # as Python floats: the same IEEE products as numpy's, without its scalar overhead
+    o0, o1, o2 = (1.0 - np.asarray(strain, float)).tolist()
+    v = model.volume0
+    W = v * np.array([o1 * o2, o0 * o2, o0 * o1])
+    dW = -v * np.array([[0.0, o2, o1], [o2, 0.0, o0], [o1, o0, 0.0]])
     return W, dW
 
 
@@ -359,6 +359,22 @@ class StageProblem:
         out = residual.trial_state(np.asarray(z, np.float64), *self._trial_args())
         self.timing.evaluate_s += time.perf_counter() - t
         return self._state(z, out)
+
+    def line_search(self, z, dz, r, first, halvings, fallback_halvings):
+        """newton.backtrack's halved steps from k = ``first`` (the full step refused),
+        compiled (gem.solver.line_search): (α, the state at z + α dz, k)."""
+        t = time.perf_counter()
+        _, alpha, k, zt, out = line_search.halvings(
+            np.asarray(z, np.float64),
+            np.asarray(dz, np.float64),
+            float(r),
+            int(first),
+            int(halvings),
+            int(fallback_halvings),
+            self._trial_args(),
+        )
+        self.timing.evaluate_s += time.perf_counter() - t
+        return alpha, self._state(zt, out), k
 
     def modified_steps(self, z, state: StageState, linear, settings, iterations_left, steps_left):
         """Newton's modified steps with the linear solver's kept dense factor, compiled
@@ -523,14 +539,14 @@ class StageProblem:
     def limit_step(self, z, dz):
         # keep one iteration from throwing a sphere across the cell
         nf = self.dofs.n_free
-        step = np.max(np.abs(dz[:nf])) if nf else 0.0
+        step = np.abs(dz[:nf]).max() if nf else 0.0
         if step > 0.25 * self.r_min:
             dz = dz * (0.25 * self.r_min / step)
         return dz
 
     def stop_reason(self, z, state: StageState) -> str:
         limit = self.settings.max_strain_increment
-        if np.max(np.abs(state.strain - self.eq.strain)) > limit:
+        if np.abs(state.strain - self.eq.strain).max() > limit:
             return f"strain jump above {limit:g}"
         return ""
 
