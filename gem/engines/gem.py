@@ -130,10 +130,10 @@ def solver_targets(targets) -> list[StageTarget]:
 def scene_path(scene, packing, targets, ws=None, model=None, settings=None):
     """Run the solver on a scene: yields (StageOutcome, Model) per stage (used by the tests).
     ``model`` and ``settings``: those of ``ws`` when the caller made it (built once)."""
-    model = model or solver_model(scene, packing)
+    model = solver_model(scene, packing) if model is None else model
     frozen = np.zeros(packing.n, bool)
     frozen[packing.rattlers] = True
-    settings = settings or solver_settings(scene)
+    settings = solver_settings(scene) if settings is None else settings
     for out in run_path(model, settings, solver_targets(targets), frozen, ws):
         yield out, model
 
@@ -197,7 +197,7 @@ def simulate_tables(scene, *, progress: bool | None = None):
                     f" reached at stage {out.stage}"
                 )
             end_reason, end_info = out.end or ("no_equilibrium", {})
-            ratio = float(stage_columns(rows[-1:])["stress_ratio"][0]) if rows else 0.0
+            ratio = float(stages_of(rows[-1:])["stress_ratio"][0]) if rows else 0.0
             tangent = end_info.get("tangent_ratio"), end_info.get("tangent_ratio_next")
             end_detail = (
                 f"stage {out.stage} ({out.phase}) has no equilibrium after {out.substeps} "
@@ -266,7 +266,7 @@ def simulate_tables(scene, *, progress: bool | None = None):
         bar.close()
     if end_reason is None:
         end_reason, end_detail = end_of_path(scene, targets, rows[-1]["stage"] if rows else 0)
-    stages = stage_columns(rows)
+    stages = stages_of(rows)
     if rows:  # mixed control: stages are matched by target_ez (as in the DEM runs)
         at = np.searchsorted(targets["stage"].to_numpy(), stages["stage"])
         stages["control"] = targets["control"].to_numpy()[at]
@@ -339,7 +339,7 @@ EXTRA_COLUMNS = (
 )
 
 
-def stage_columns(rows: list[dict]) -> dict:
+def stages_of(rows: list[dict]) -> dict:
     """stages.csv's columns of the stages' raw records (:func:`simulate`), the invariants
     evaluated once over the path (records.stage_columns), then GEM's own columns."""
     if not rows:
