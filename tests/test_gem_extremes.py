@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from conftest import write_scene
+from conftest import ROOT, write_scene
 from gem.engines.gem import simulate
 from gem.core.packing import Packing
 from gem.packings.lattice import fcc14
@@ -126,3 +126,22 @@ def test_barely_separated_spheres_close_onto_the_touching_path(tmp_path):
         scale = np.abs(st_t[k]).max()
         assert_allclose(st_s[k], eps + st_t[k] / (1 + delta), rtol=0, atol=1e-8 * scale)
     no_nan(st_s, contacts)
+
+
+def test_a_first_stage_without_equilibrium_is_not_a_peak():
+    """random141 from its touching state with a fifth of its consolidation step (0.004):
+    the first tangent step opens about a hundred contacts, the rest is a mechanism, and
+    Newton finds no equilibrium at stage 1. Nothing has carried load, so the end is
+    ``no_equilibrium`` (it was labelled a peak: the tangent with the statuses one step on
+    is singular), flagged ``before_any_load``, with the mechanism reported."""
+    scene = load_scene(
+        ROOT / "reference_runs" / "scenes" / "random141.toml",
+        ["loading.iso_increment=0.004", "loading.max_stages=1"],
+    )
+    stages, _, meta = simulate(scene, progress=False)
+    assert len(stages) == 0
+    assert meta["end_reason"] == "no_equilibrium"
+    end = meta["end_of_path"]
+    assert end["before_any_load"] is True
+    assert end["tangent_ratio"] > 0.99 and end["tangent_ratio_next"] < 0.05
+    assert len(end["opening_contacts"]) > 50

@@ -408,7 +408,8 @@ def classify_failure(
     asked for a strain jump beyond the limit (the assembly flows); else ``no_equilibrium``.
     Returns (reason, details): both ratios, the mechanism (contacts sliding, contacts
     opening with the step), the detached spheres and the residual history."""
-    if eq.contacts is None:  # failed at the first stage: the state of the packing as given
+    unloaded = eq.contacts is None  # failed at the first stage: the packing as given
+    if unloaded:
         prob = StageProblem(model, settings, ws, eq, eq.pairs, np.zeros(3))
         eq.contacts = prob.evaluate(prob.start()).contacts
     tangent, elastic, internal = stress_strain_tangent(model, settings, ws, eq)
@@ -449,5 +450,10 @@ def classify_failure(
     # ratio, one stage above the last equilibrium, whose tangent is still 0.42 elastic)
     flows = (failed.reason or "").startswith("strain jump")
     details["flows"] = bool(flows)
-    peak = min(ratio, ratio_next) < PEAK_TANGENT_RATIO or unstable or flows
+    details["before_any_load"] = bool(unloaded)
+    # before any stage has carried load there is no peak to reach: a first stage without
+    # equilibrium is the packing as given failing under its first load step (random141
+    # with a fifth of its consolidation step: 106 contacts open in the tangent step and
+    # the rest is a mechanism until near pairs close), or numbers beyond float64 (kn = 1e300)
+    peak = not unloaded and (min(ratio, ratio_next) < PEAK_TANGENT_RATIO or unstable or flows)
     return ("peak" if peak else "no_equilibrium"), details
