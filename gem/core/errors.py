@@ -11,6 +11,13 @@ class BadInput(Exception):
         super().__init__(f"{where}{what}{message}")
 
 
+def not_a_file(path) -> str | None:
+    """Why ``path`` cannot be read as a file ("is a directory", "does not exist"), or None."""
+    if path.is_file():
+        return None
+    return "is a directory" if path.is_dir() else "does not exist"
+
+
 class EngineError(Exception):
     """An engine crashed, timed out or produced unusable output: exit code 1, log tail shown."""
 

@@ -17,7 +17,7 @@ import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
 
-from gem.core.errors import BadInput
+from gem.core.errors import BadInput, not_a_file
 
 COLUMNS = ["id", "x", "y", "z", "radius", "role"]
 ROLES = ("boundary", "internal")
@@ -229,9 +229,9 @@ def write_packing(p: Packing, path) -> None:
 def read_packing(path, *, touch_tol: float = 1e-9) -> Packing:
     """Read and validate a packing CSV; raises BadInput naming the file, row and value."""
     path = Path(path)
-    if not path.is_file():
-        what = "is a directory" if path.is_dir() else "does not exist"
-        raise BadInput(f"packing file {what}", file=path)
+    problem = not_a_file(path)
+    if problem:
+        raise BadInput(f"packing file {problem}", file=path)
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:

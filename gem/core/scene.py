@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from gem.core.errors import BadInput
+from gem.core.errors import BadInput, not_a_file
 from gem.core.records import contact_rule_error
 
 REQUIRED = object()
@@ -504,11 +504,10 @@ def scene_from_dict(raw: dict, source: Path, overrides=(), packing=None) -> Scen
         overrides=list(overrides),
         packing=packing,
     )
-    if packing is None and not scene.packing_path.is_file():
+    problem = None if packing is not None else not_a_file(scene.packing_path)
+    if problem:
         raise BadInput(
-            "packing file is a directory"
-            if scene.packing_path.is_dir()
-            else "packing file does not exist",
+            f"packing file {problem}",
             file=source,
             key="packing.file",
             value=resolved["packing"]["file"],
@@ -519,8 +518,9 @@ def scene_from_dict(raw: dict, source: Path, overrides=(), packing=None) -> Scen
 def read_toml(path, what: str = "file") -> dict:
     """Parse a TOML file; a missing or malformed file is :class:`BadInput` naming it."""
     path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"{what} does not exist", file=path)
+    problem = not_a_file(path)
+    if problem:
+        raise BadInput(f"{what} {problem}", file=path)
     try:
         return tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
