@@ -22,16 +22,16 @@ from gem.solver.residual import trial_state
 @njit(cache=True)
 def halvings(z, dz, r, first, line_search_halvings, fallback_halvings, trial_args):
     """From k = ``first`` up: the first α = 2^-k (k < line_search_halvings) whose trial
-    residual norm is below ``r``; otherwise α = 2^-fallback_halvings. Returns (found, α,
-    k, the trial point, :func:`trial_state`'s outputs there)."""
+    residual norm is below ``r``; otherwise α = 2^-fallback_halvings. Returns (α, k, the
+    trial point, :func:`trial_state`'s outputs there)."""
     k = first
     while k < line_search_halvings:
         alpha = 0.5**k
         zt = z + alpha * dz
         out = trial_state(zt, *trial_args)
         if out[16] < r:
-            return True, alpha, k, zt, out
+            return alpha, k, zt, out
         k += 1
     alpha = 0.5**fallback_halvings
     zt = z + alpha * dz
-    return False, alpha, fallback_halvings, zt, trial_state(zt, *trial_args)
+    return alpha, fallback_halvings, zt, trial_state(zt, *trial_args)

@@ -364,7 +364,7 @@ class StageProblem:
         """newton.backtrack's halved steps from k = ``first`` (the full step refused),
         compiled (gem.solver.line_search): (α, the state at z + α dz, k)."""
         t = time.perf_counter()
-        _, alpha, k, zt, out = line_search.halvings(
+        alpha, k, zt, out = line_search.halvings(
             np.asarray(z, np.float64),
             np.asarray(dz, np.float64),
             float(r),
