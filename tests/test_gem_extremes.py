@@ -129,14 +129,16 @@ def test_barely_separated_spheres_close_onto_the_touching_path(tmp_path):
 
 
 def test_a_first_stage_without_equilibrium_is_not_a_peak():
-    """random141 from its touching state with a fifth of its consolidation step (0.004):
-    the first tangent step opens about a hundred contacts, the rest is a mechanism, and
-    Newton finds no equilibrium at stage 1. Nothing has carried load, so the end is
-    ``no_equilibrium`` (it was labelled a peak: the tangent with the statuses one step on
-    is singular), flagged ``before_any_load``, with the mechanism reported."""
+    """random141 from its touching state with a fifth of its consolidation step (0.004),
+    without relaxation through snap-throughs (gem.snap_through = "end"): the first tangent
+    step opens about a hundred contacts, the rest is a mechanism, and Newton finds no
+    equilibrium at stage 1. Nothing has carried load, so the end is ``no_equilibrium`` (it
+    was labelled a peak: the tangent with the statuses one step on is singular), flagged
+    ``before_any_load``, with the mechanism reported. (With the default, "relax", the
+    packing snaps through and the path goes on: tests/test_relax.py.)"""
     scene = load_scene(
         ROOT / "reference_runs" / "scenes" / "random141.toml",
-        ["loading.iso_increment=0.004", "loading.max_stages=1"],
+        ["loading.iso_increment=0.004", "loading.max_stages=1", "gem.snap_through=end"],
     )
     stages, _, meta = simulate(scene, progress=False)
     assert len(stages) == 0

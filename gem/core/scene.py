@@ -188,6 +188,14 @@ SCHEMA: dict[str, Any] = {
             "a (sub)stage whose converged strain increment is off the tangent prediction by "
             "more than this factor is a snap-through, not a quasi-static step",
         ),
+        "snap_through": Key(
+            "relax",
+            str,
+            one_of("relax", "end"),
+            "a stage with no quasi-static equilibrium even in its smallest sub-step: relax "
+            "through the snap-through to the equilibrium damped motion comes to rest at (as "
+            "damped DEM does; stages.csv relaxed = 1), or end the path there",
+        ),
         "linear_solver": Key(
             "auto",
             str,

@@ -76,6 +76,7 @@ def solver_settings(scene) -> Settings:
         boundary_rotation_free=scene.data["boundary"]["rotation"] == "free",
         path_tolerance=g["path_tolerance"],
         linear_solver=g["linear_solver"],
+        snap_through=g["snap_through"],
         deadline=time.monotonic() + g["timeout_s"] if g.get("timeout_s") else None,
     )
 
@@ -201,7 +202,9 @@ def simulate_tables(scene, *, progress: bool | None = None):
             tangent = end_info.get("tangent_ratio"), end_info.get("tangent_ratio_next")
             end_detail = (
                 f"stage {out.stage} ({out.phase}) has no equilibrium after {out.substeps} "
-                f"sub-steps: {out.reason}; last converged stage "
+                f"sub-steps: {out.reason}"
+                + (f", nor by relaxation: {out.relax_failure}" if out.relax_failure else "")
+                + "; last converged stage "
                 f"{rows[-1]['stage'] if rows else 0} at tau_oct/p = {ratio:.6g}"
             )
             if tangent[0] is not None:
@@ -256,6 +259,7 @@ def simulate_tables(scene, *, progress: bool | None = None):
                 st.fn[keep], np.linalg.norm(st.ft[keep], axis=1), c["kn"], c["kt"]
             ),
             dissipation=eq.dissipation,
+            relaxed=int(out.relaxed),
         )
         previous = now
         rows.append(row)
@@ -297,6 +301,8 @@ def simulate_tables(scene, *, progress: bool | None = None):
             "rattler_treatment": "start detached: held where they are outside the unknowns "
             "until a contact of theirs carries load (docs/model.md, detachment)",
             "detached_spheres": [s for s in detached_spans if s["spheres"]],
+            # stages reached by relaxation through a snap-through (gem.snap_through)
+            "relaxed_stages": [int(r["stage"]) for r in rows if r["relaxed"]],
             "regularised_linear_solves": ws.linear.regularised,
             # a packing with no contact: the isotropic strain of every sphere that closed its
             # first gap before stage 1 (included in the strains recorded; null: none needed)
@@ -336,6 +342,7 @@ EXTRA_COLUMNS = (
     "work",
     "stored_energy",
     "dissipation",
+    "relaxed",
 )
 
 

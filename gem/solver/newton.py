@@ -10,7 +10,9 @@ A *problem* supplies (as DOLFINx splits NonlinearProblem from NewtonSolver):
 - ``tangent_key(state) -> bytes``: equal keys promise nearly equal Jacobians (for the
   stage problem: same candidate list and same stick/slip/open status of every contact);
 - optionally ``preconditioner(z, state)``: a symmetric positive definite matrix for an
-  iterative linear solver to build its preconditioner on (PETSc's P beside A).
+  iterative linear solver to build its preconditioner on (PETSc's P beside A);
+- for :func:`relax` only, ``damping(z, state)``: the diagonal of a pseudo-mass matrix, with
+  the signs of the Jacobian's diagonal.
 
 Modified Newton (``reuse_factor``): while the key stays the one of the factorisation
 kept by the linear solver — across iterations *and* calls — a step is one
@@ -22,6 +24,9 @@ solver has it (gem.solver.linear: GMRES preconditioned with the kept sparse fact
 refactorisation only when that stalls), else factorised.
 
 The solver returns the last state, so the caller never recomputes it.
+
+:func:`relax` is the other solver: pseudo-transient continuation, for a problem whose
+solution is not reached along Newton's path (a snap-through).
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 
 @dataclass(frozen=True)
@@ -53,6 +59,14 @@ class NewtonSettings:
     # none in fcc14, random141, fcc_block); the failing sub-steps at a peak cycle between
     # contact statuses for all max_iterations (fcc14 μσ = −1: 58 % of its run)
     stall_iterations: int = 15
+    # pseudo-time steps of relax(). Its converged solves of random141 from loose starts took
+    # 15-82 (kn = 3000-10000, iso_increment = 0.004); at a peak it does not converge at all
+    relax_iterations: int = 200
+    # ...and it gives up when the residual has not fallen below its least value in this many
+    # steps: at a peak the motion flows on and the residual creeps up after the first few
+    # steps (fcc14 μσ = −1, the FCC block), while the loose starts waited at most 49 steps
+    # for a new least residual (iso_increment = 0.004, while the packing buckles)
+    relax_stall: int = 80
 
 
 @dataclass
@@ -143,6 +157,25 @@ def backtrack(problem, z, dz, r: float, settings: NewtonSettings, resume: int = 
     return fallback[0], fallback[1], settings.fallback_halvings
 
 
+def finished(problem, z, state, it, history, settings, give_up, first=None):
+    """The tests at the top of every iteration of :func:`solve` and :func:`relax`: the
+    residual norm appended to ``history``, then a NewtonResult if the solve is over —
+    converged, non-finite, the problem's ``stop_reason``, the solver's own ``give_up(r)``
+    reason, or the deadline — else None."""
+    r = state.norm
+    history.append(float(r))
+    if not math.isfinite(r):
+        return NewtonResult(False, z, state, it, r, "non-finite residual", first, history)
+    if r <= settings.tolerance:
+        return NewtonResult(True, z, state, it, r, "", first, history)
+    reason = problem.stop_reason(z, state) or give_up(r)
+    if not reason and settings.deadline is not None and time.monotonic() > settings.deadline:
+        reason = "wall-clock limit"
+    if reason:
+        return NewtonResult(False, z, state, it, r, reason, first, history)
+    return None
+
+
 def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonResult:
     z = np.array(z0, float)
     state = problem.evaluate(z)
@@ -151,25 +184,22 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
     it = 0
     modified_failed = False
     halvings = 0  # of the last line search's accepted step
-    while True:
-        r = state.norm
-        history.append(float(r))
-        if not math.isfinite(r):
-            return NewtonResult(False, z, state, it, r, "non-finite residual", first, history)
-        if r <= settings.tolerance:
-            return NewtonResult(True, z, state, it, r, "", first, history)
-        reason = problem.stop_reason(z, state)
-        if not reason and it >= settings.max_iterations:
-            reason = f"no convergence in {settings.max_iterations} iterations (residual {r:.2e})"
-        if not reason and stalled(history, settings.stall_iterations):
-            reason = (
+
+    def give_up(r):
+        if it >= settings.max_iterations:
+            return f"no convergence in {settings.max_iterations} iterations (residual {r:.2e})"
+        if stalled(history, settings.stall_iterations):
+            return (
                 f"no progress in {settings.stall_iterations} iterations (residual {r:.2e}, "
                 f"best {min(history):.2e})"
             )
-        if not reason and settings.deadline is not None and time.monotonic() > settings.deadline:
-            reason = "wall-clock limit"
-        if reason:
-            return NewtonResult(False, z, state, it, r, reason, first, history)
+        return ""
+
+    while True:
+        ended = finished(problem, z, state, it, history, settings, give_up, first)
+        if ended is not None:
+            return ended
+        r = state.norm
         key = problem.tangent_key(state) if settings.reuse_factor else None
         if key is not None and getattr(linear, "key", None) == key and not modified_failed:
             # the problem's own compiled loop of the steps below, if it has one: it hands
@@ -230,3 +260,72 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
         state = trial
         it += 1
         modified_failed = False
+
+
+# The pseudo-time step's factor per step (switched evolution relaxation: the step grows as
+# the residual falls and shrinks as it rises, by the residuals' ratio clipped to this range)
+RELAX_STEP_RANGE = (0.5, 2.0)
+RELAX_STEP_MAX = 1e14  # M/δ below round-off of J: a Newton step
+
+
+def shifted(J, d):
+    """J + diag(d), for a dense array or a sparse matrix (whose pattern has the diagonal)."""
+    if isinstance(J, np.ndarray):
+        A = J.copy()
+        A[np.diag_indices_from(A)] += d
+        return A
+    return (J + sp.diags(d, format=J.format)).asformat(J.format)
+
+
+def relax(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonResult:
+    """The equilibrium that the damped motion M ż = −F(z) comes to rest at, from z0:
+    pseudo-transient continuation (Kelley & Keyes, SIAM J. Numer. Anal. 35, 1998), for
+    when Newton's path has no continuation to it (a snap-through, where damped dynamics
+    jumps to another equilibrium). Backward-Euler steps of pseudo-time δ,
+    (M/δ + J) Δz = −F, every step taken, since the residual rises while a mechanism moves;
+    δ starts at 1 (for M the size of the Jacobian's diagonal, about half a Newton step) and
+    is multiplied after every step by the residuals' ratio r_old / r_new clipped to
+    RELAX_STEP_RANGE, so once the motion settles the steps become Newton's and converge
+    quadratically. M is the
+    problem's ``damping`` (its own choice of drag); the result's equilibrium is judged on
+    the unchanged residual and tolerance. Gives up after ``relax_iterations`` steps, after
+    ``relax_stall`` steps without a new least residual, at the problem's stop_reason, or at
+    the deadline."""
+    z = np.array(z0, float)
+    state = problem.evaluate(z)
+    mass = np.asarray(problem.damping(z, state), float)
+    delta = 1.0
+    history: list = []
+    it = 0
+
+    def give_up(r):
+        if it >= settings.relax_iterations:
+            return f"no rest in {settings.relax_iterations} pseudo-time steps (residual {r:.2e})"
+        best_at = int(np.argmin(history))  # the first of the least residuals
+        if it - best_at >= settings.relax_stall:
+            return (
+                f"no rest: the residual has not fallen below {history[best_at]:.2e} in "
+                f"{settings.relax_stall} pseudo-time steps (residual {r:.2e})"
+            )
+        return ""
+
+    while True:
+        ended = finished(problem, z, state, it, history, settings, give_up)
+        if ended is not None:
+            return ended
+        r = state.norm
+        A = shifted(problem.jacobian(z, state), mass / delta)
+        linear.key = None  # a new matrix every step
+        precond = None
+        if getattr(linear, "iterative", False) and hasattr(problem, "preconditioner"):
+            precond = functools.partial(problem.preconditioner, z, state)
+        dz = linear.solve(
+            A, -state.residual, linear_rtol(history, settings.tolerance, linear), precond
+        )
+        if dz is None or not np.isfinite(dz).all():
+            return NewtonResult(False, z, state, it, r, "singular stiffness", None, history)
+        z = z + problem.limit_step(z, dz)
+        state = problem.evaluate(z)
+        it += 1
+        lo, hi = RELAX_STEP_RANGE
+        delta = min(delta * min(max(r / max(state.norm, 1e-300), lo), hi), RELAX_STEP_MAX)

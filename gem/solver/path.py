@@ -1,8 +1,10 @@
 """A whole load path: stage after stage, with sub-stepping.
 
 Each recorded stage is an equilibrium at its target. A stage that does not converge is
-split in halves (up to ``max_halvings`` times); if even the smallest piece fails, the path
-ends there — the paper's curves end the same way ("the unstable part is dropped").
+split in halves (up to ``max_halvings`` times); if even the smallest piece fails, the stage
+is relaxed through the snap-through (``settings.snap_through``), and if that finds no
+equilibrium either, the path ends there — the paper's curves end the same way ("the
+unstable part is dropped").
 Plain arrays in (a :class:`~gem.solver.stage.Model`, a settings record, the stage targets),
 outcomes out; the engine adapter (gem.engines.gem) translates a scene.
 """
@@ -139,6 +141,8 @@ class StageOutcome:
     history: list | None = None
     detached: np.ndarray | None = None  # ids of spheres outside the unknowns after the stage
     end: tuple | None = None  # a failed stage: (reason, details) from classify_failure
+    relaxed: bool = False  # reached by relaxation through a snap-through (reach)
+    relax_failure: str = ""  # a failed stage: why its relaxation failed too (reach)
 
 
 def advance(
@@ -213,17 +217,56 @@ def advance(
     return piece, pieces
 
 
+def reach(
+    model: Model,
+    settings: Settings,
+    ws: Workspace,
+    eq: Equilibrium,
+    start: StageTarget,
+    target: StageTarget,
+) -> tuple[StageResult, int]:
+    """:func:`advance` to ``target``; when no sub-step has a quasi-static equilibrium and
+    ``settings.snap_through`` is "relax", relax from ``eq`` to the equilibrium at the target
+    that damped motion comes to rest at (newton.relax), as damped DEM does through a
+    snap-through: a packing that is not rigid under its first load (random141 with
+    kn = 3000–10000 or a fifth of its consolidation step: it buckles, near pairs close,
+    and it carries load again) or a contact network that buckles. The relaxed equilibrium
+    need not continue the last one; it must still be within ``max_strain_increment`` of it
+    (a larger jump is a loss of stability of the assembly, and at a peak no equilibrium is
+    found anyway). A failed relaxation leaves advance's failure, the one that is
+    classified. Returns the result and the number of sub-steps solved."""
+    res, pieces = advance(model, settings, ws, eq, start, target, settings.max_halvings)
+    if res.converged or settings.snap_through != "relax" or res.reason == "wall-clock limit":
+        return res, pieces
+    relaxed = solve_detaching(model, settings, ws, eq, target, relax=True)
+    if not relaxed.converged and relaxed.reason == "wall-clock limit":
+        relaxed.iterations += res.iterations
+        return relaxed, pieces
+    if not relaxed.converged:
+        res.iterations += relaxed.iterations
+        res.relax_failure = relaxed.reason
+        return res, pieces
+    relaxed.iterations += res.iterations
+    return relaxed, pieces + 1
+
+
 MAX_DETACH_ROUNDS = 4
 
 
 def solve_detaching(
-    model: Model, settings: Settings, ws: Workspace, eq: Equilibrium, target: StageTarget
+    model: Model,
+    settings: Settings,
+    ws: Workspace,
+    eq: Equilibrium,
+    target: StageTarget,
+    relax: bool = False,
 ) -> StageResult:
     """One step to ``target``; if it finds no equilibrium and internal spheres have lost
     every contact in the last trial, hold them where they were (``ws.frozen``) and solve
     again — a singular system, not a loss of stability of the assembly. A detachment is
     kept only if it gives an equilibrium; otherwise the held set is restored and the
-    first failure returned (so halving sees the system as it was)."""
+    first failure returned (so halving sees the system as it was). ``relax``: relaxation
+    instead of Newton (solve_stage)."""
 
     def solve():
         return solve_stage(
@@ -234,6 +277,7 @@ def solve_detaching(
             target.stress,
             strain_control=target.strain_control,
             target_strain=target.strain,
+            relax=relax,
         )
 
     def lost_in(st):  # moving internal spheres without a touching contact in state st
@@ -320,7 +364,7 @@ def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
             target = replace(
                 target, strain=np.where(target.strain_control, base + target.strain, 0.0)
             )
-        res, pieces = advance(model, settings, ws, eq, start, target, settings.max_halvings)
+        res, pieces = reach(model, settings, ws, eq, start, target)
         detached = ws.frozen.copy()  # spheres that lost their contacts within the stage
         if res.converged:
             new = res.equilibrium
@@ -331,7 +375,7 @@ def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
                 # a contact of a detached sphere closed: rejoin, if the stage still converges
                 trial = detached & ~back
                 ws.set_frozen(trial)
-                again, more = advance(model, settings, ws, eq, start, target, settings.max_halvings)
+                again, more = reach(model, settings, ws, eq, start, target)
                 pieces += more
                 if again.converged:
                     res, detached = again, trial
@@ -361,6 +405,8 @@ def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
             jump_ratio=res.jump_ratio,
             history=res.history,
             detached=np.flatnonzero(detached),
+            relaxed=res.relaxed,
+            relax_failure=res.relax_failure,
         )
         if not res.converged and res.reason != "wall-clock limit":
             try:
@@ -438,6 +484,7 @@ def classify_failure(
         ],
         "residual_history": [float(r) for r in (failed.history or [])],
         "failure": failed.reason,
+        "relaxation": failed.relax_failure,  # "" when not tried (gem.snap_through = "end")
     }
     # internal stiffness a millionth of one contact's kn or less: a mechanism (fcc14
     # mu_sigma = -0.5 ends with 9.5e-6 = 7e-8 kn once its y-face spheres detach)

@@ -23,4 +23,7 @@ class Settings:
     # change (docs/model.md, "GEM stage solve"); None: SLIDING_STIFFNESS for systems
     # solved sparse (above gem.solver.linear.DENSE_UP_TO unknowns), 0 for dense ones
     sliding_stiffness: float | None = None
+    # a stage without a quasi-static equilibrium: "relax" through the snap-through to the
+    # equilibrium damped motion comes to rest at (path.reach), or "end" the path there
+    snap_through: str = "relax"
     deadline: float | None = None  # time.monotonic() at which to give up

@@ -88,6 +88,8 @@ class StageResult:
     history: list = field(default_factory=list)
     last_state: object = None  # the last Newton state (a failed stage: where it gave up)
     coarse: int = 0  # pieces kept whole although their slip turn exceeds path_tolerance
+    relaxed: bool = False  # reached by relaxation (newton.relax) through a snap-through
+    relax_failure: str = ""  # a failed stage: why its relaxation found no equilibrium either
 
 
 @dataclass
@@ -536,6 +538,24 @@ class StageProblem:
         )
         return b"%d:" % self.pattern.serial + status.tobytes() + self.strain_control.tobytes()
 
+    def damping(self, z, state: StageState) -> np.ndarray:
+        """The pseudo-mass of a relaxation (newton.relax), with the Jacobian's signs: the
+        same drag on every free DOF — the median of the Jacobian's free diagonal, a typical
+        sphere's contact stiffness — as damped DEM slows every sphere alike; on the strain
+        rows the Jacobian's own diagonal (the boundary's stiffness, as a DEM servo moves the
+        walls by the stress error over a modulus). Why not the Jacobian's diagonal on the
+        free rows too: a sphere losing its contacts then loses its drag, races ahead, and
+        limit_step shrinks everybody's step with it (random141 with kn = 3000: 322 steps
+        against 16; with iso_increment = 0.004 no rest in 1000 steps against 82)."""
+        d = np.array(self.jacobian(z, state).diagonal(), float)
+        nf = self.dofs.n_free
+        if nf:
+            # free rows of the Jacobian are −TᵀKT: a negative diagonal
+            d[:nf] = -(np.median(np.abs(d[:nf])) or self.model.law.kn)
+        rows = d[nf:]
+        d[nf:] = np.where(rows > 0, rows, np.abs(rows).max() or 1.0)
+        return d
+
     def limit_step(self, z, dz):
         # keep one iteration from throwing a sphere across the cell
         nf = self.dofs.n_free
@@ -568,8 +588,11 @@ def solve_stage(
     *,
     strain_control: np.ndarray | None = None,
     target_strain: np.ndarray | None = None,
+    relax: bool = False,
 ) -> StageResult:
-    """Newton–Raphson from ``eq`` to the equilibrium with normal stresses ``target``.
+    """Newton–Raphson from ``eq`` to the equilibrium with normal stresses ``target``;
+    ``relax``: relaxation (newton.relax) from ``eq`` instead, an equilibrium that need not
+    continue the last one (so the snap-through test below does not apply).
 
     The candidate list (pairs within ``candidate_margin`` at the start) is extended by every
     contact found closed in the converged state outside it, and the stage is solved again
@@ -588,11 +611,15 @@ def solve_stage(
     for _extension in range(MAX_CANDIDATE_EXTENSIONS + 1):
         prob = StageProblem(model, settings, ws, eq, pairs, target, strain_control, target_strain)
         z0 = prob.initial_guess()  # the retry below has the same (same eq, target, unknowns)
-        res = newton.solve(prob, z0, opts, ws.linear)
+        if relax:
+            z0 = prob.start()  # at rest at the last equilibrium
+            res = newton.relax(prob, z0, opts, ws.linear)
+        else:
+            res = newton.solve(prob, z0, opts, ws.linear)
         iterations += res.iterations
         ws.timing.iterations += res.iterations
         stalled = not res.converged and res.reason.startswith("no convergence")
-        if stalled and not prob.sliding_stiffness:
+        if stalled and not prob.sliding_stiffness and not relax:
             # Newton stalled, typically cycling between stick and slide at contacts sitting
             # at the Coulomb limit: once more with sliding contacts keeping some tangential
             # stiffness in Newton's tangent while statuses change (newton_contacts)
@@ -625,7 +652,7 @@ def solve_stage(
         W0, _ = weights(model, eq.strain, settings.small)
         secant = np.max(np.abs(target - eq.Q / W0)) / model.p_scale * np.max(np.abs(eq.strain))
         jump_ratio = jump / max(np.max(np.abs(predicted)), secant, 1e-300)
-        if jump_ratio > settings.jump_factor:
+        if jump_ratio > settings.jump_factor and not relax:
             # the equilibrium found is not the continuation of the last one: a snap-through
             # (past a limit point under stress control), i.e. no quasi-static path to it
             return StageResult(
@@ -671,12 +698,20 @@ def solve_stage(
         Q=st.Q.copy(),
         contacts=cs,
         target=np.array(target, float),
-        step=res.z - prob.start(),
+        # the secant predictor of the next stage (initial_guess); not a snap-through's jump
+        step=None if relax else res.z - prob.start(),
         step_load=None if eq.target is None else target - eq.target,
         step_dofs=ws.dofs,
     )
     return StageResult(
-        True, iterations, float(res.residual), "", new, float(jump_ratio), res.history
+        True,
+        iterations,
+        float(res.residual),
+        "",
+        new,
+        float(jump_ratio),
+        res.history,
+        relaxed=relax,
     )
 
 

@@ -1,0 +1,168 @@
+"""Relaxation through a snap-through (newton.relax, path.reach, gem.snap_through).
+
+Problems and the answers they must give:
+- the cubic F(z) = z³ − z − c, c = 0.3, from z = 0, with damping M = 2: the damped motion
+  M ż = −F starts upwards (ż(0) = c / M > 0) and comes to rest at the largest root of
+  z³ − z − c (1.1254…, F' > 0: a stable equilibrium). relax() must end there to the
+  tolerance; Newton from the same start converges to the root −0.3389…, where F' < 0 (an
+  unstable equilibrium: why Newton alone cannot stand in for damped motion);
+- the same with the Jacobian as a sparse matrix, solved by SuperLU: the same root (the
+  pseudo-time shift J + M/δ is formed on sparse matrices too);
+- F(z) = z² + 1 has no root: relax() gives up, after relax_stall steps without a lower
+  residual or at relax_iterations, with a reason;
+- random141 with kn = 3000 (σ/kn of its first consolidation steps a third of the
+  shipped): stage 1 converges with three internal spheres left without a loaded contact,
+  and stage 2 has no quasi-static continuation (the contact network buckles until near
+  pairs close). With gem.snap_through = "end" the path ends there; with "relax" (the
+  default) stage 2 is relaxed and the path goes on, stage 1 being the same in both. The
+  relaxed stage is an equilibrium like every other: its Love–Weber stress is the target
+  to 1e-9 p0, its residual below gem.tolerance; its strain is not the tangent's
+  continuation (jump_ratio above gem.jump_factor), and it is the only stage marked relaxed;
+- where no equilibrium exists (fcc14 μσ = −1 past its peak at stage 183) relaxation finds
+  none either, and the path ends as without it: same stage, same τoct/p, same end reason.
+"""
+
+from dataclasses import replace
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from numpy.testing import assert_allclose
+
+from conftest import ROOT
+from gem.core.scene import load_scene
+from gem.engines.gem import simulate
+from gem.solver import newton
+from gem.solver.linear import LinearSolver
+
+C = 0.3
+
+
+class Cubic:
+    """F(z) = z³ − z − C (one unknown), damping 2."""
+
+    def evaluate(self, z):
+        F = z**3 - z - C
+        return SimpleNamespace(residual=F, norm=float(abs(F[0])))
+
+    def jacobian(self, z, state):
+        return np.array([[3.0 * z[0] ** 2 - 1.0]])
+
+    def damping(self, z, state):
+        return np.array([2.0])
+
+    def limit_step(self, z, dz):
+        return dz
+
+    def stop_reason(self, z, state):
+        return ""
+
+    def tangent_key(self, state):
+        return None
+
+
+class NoRoot(Cubic):
+    def evaluate(self, z):
+        F = z**2 + 1.0
+        return SimpleNamespace(residual=F, norm=float(abs(F[0])))
+
+    def jacobian(self, z, state):
+        return np.array([[2.0 * z[0]]])
+
+
+SETTINGS = newton.NewtonSettings(1e-12, 40, reuse_factor=False)
+
+
+def test_relax_comes_to_rest_where_the_damped_motion_does():
+    roots = np.sort(np.roots([1.0, 0.0, -1.0, -C]).real)
+    res = newton.relax(Cubic(), np.zeros(1), SETTINGS, LinearSolver("lapack-lu"))
+    assert res.converged
+    assert_allclose(res.z[0], roots[-1], rtol=0, atol=1e-11)
+    assert 3.0 * res.z[0] ** 2 - 1.0 > 0  # stable
+    plain = newton.solve(Cubic(), np.zeros(1), SETTINGS, LinearSolver("lapack-lu"))
+    assert plain.converged
+    assert_allclose(plain.z[0], roots[1], rtol=0, atol=1e-11)
+    assert 3.0 * plain.z[0] ** 2 - 1.0 < 0  # Newton's root is unstable
+
+
+class SparseCubic(Cubic):
+    def jacobian(self, z, state):
+        return sp.csc_matrix(super().jacobian(z, state))
+
+
+def test_relax_on_sparse_matrices():
+    dense = newton.relax(Cubic(), np.zeros(1), SETTINGS, LinearSolver("lapack-lu"))
+    sparse = newton.relax(SparseCubic(), np.zeros(1), SETTINGS, LinearSolver("superlu"))
+    assert sparse.converged and sparse.iterations == dense.iterations
+    assert_allclose(sparse.z, dense.z, rtol=0, atol=1e-13)
+    J = sp.random(6, 6, density=0.5, format="csr", random_state=1) + sp.eye(6, format="csr")
+    d = np.arange(1.0, 7.0)
+    assert_allclose(newton.shifted(J, d).toarray(), J.toarray() + np.diag(d), rtol=0, atol=0)
+    assert newton.shifted(J, d).format == "csr"
+
+
+def test_relax_without_an_equilibrium_gives_up():
+    """z² + 1 is least at the start (F = 1): the motion runs off, and relaxation gives up
+    once relax_stall steps have not lowered the residual, or at relax_iterations."""
+    res = newton.relax(NoRoot(), np.zeros(1), SETTINGS, LinearSolver("lapack-lu"))
+    assert not res.converged and res.iterations == SETTINGS.relax_stall
+    assert res.reason.startswith("no rest: the residual has not fallen below 1.00e+00")
+    patient = replace(SETTINGS, relax_stall=10**9)
+    res = newton.relax(NoRoot(), np.zeros(1), patient, LinearSolver("lapack-lu"))
+    assert not res.converged and res.iterations == SETTINGS.relax_iterations
+    assert res.reason.startswith("no rest in 200 pseudo-time steps")
+
+
+def random141(*overrides):
+    scene = load_scene(
+        ROOT / "reference_runs" / "scenes" / "random141.toml",
+        ["contact.kn=3000", "loading.max_stages=2", *overrides],
+    )
+    return simulate(scene, progress=False)
+
+
+@pytest.fixture(scope="module")
+def loose():
+    return random141(), random141("gem.snap_through=end")
+
+
+def test_without_relaxation_the_loose_packing_ends_at_its_snap_through(loose):
+    _, (stages, _, meta) = loose
+    assert meta["last_converged_stage"] == 1 and len(stages) == 1
+    assert meta["end_reason"] in ("peak", "no_equilibrium")
+    assert meta["end_of_path"]["relaxation"] == ""  # not tried
+    assert meta["model"]["relaxed_stages"] == []
+
+
+def test_relaxation_carries_the_loose_packing_through(loose):
+    (stages, contacts, meta), (ended, _, _) = loose
+    assert meta["end_reason"] == "max_stages" and len(stages) == 102
+    assert meta["model"]["relaxed_stages"] == [2]
+    assert stages["relaxed"].tolist() == [0, 1] + [0] * 100
+    # before the snap-through the two runs are the same run
+    assert stages.iloc[0].drop(["wall_s"]).equals(ended.iloc[0].drop(["wall_s"]))
+    snap = stages.iloc[1]
+    assert snap["jump_ratio"] > 10.0  # gem.jump_factor: not the tangent's continuation
+    assert snap["residual"] <= 1e-10
+    for axis in "xyz":
+        assert abs(snap[f"s{axis}"] - snap[f"target_s{axis}"]) <= 1e-9 * 2.0  # p0 = 2
+    numbers = stages.select_dtypes("number").drop(columns=["mu_sigma"])
+    assert np.isfinite(numbers.to_numpy(float)).all()
+    assert np.isfinite(contacts.select_dtypes("number").to_numpy(float)).all()
+
+
+def test_where_no_equilibrium_exists_relaxation_changes_nothing():
+    fcc14 = ROOT / "reference_runs" / "scenes" / "fcc14.toml"
+    runs = [
+        simulate(
+            load_scene(fcc14, ["loading.mu_sigma=-1.0", f"gem.snap_through={mode}"]), progress=False
+        )
+        for mode in ("relax", "end")
+    ]
+    (a, _, ma), (b, _, mb) = runs
+    assert ma["last_converged_stage"] == mb["last_converged_stage"] == 183
+    assert ma["end_reason"] == mb["end_reason"] == "peak"
+    assert a["stress_ratio"].iloc[-1] == b["stress_ratio"].iloc[-1]
+    assert ma["end_of_path"]["relaxation"].startswith("no rest")
+    assert ma["model"]["relaxed_stages"] == []
