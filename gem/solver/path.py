@@ -234,11 +234,23 @@ def reach(
     need not continue the last one; it must still be within ``max_strain_increment`` of it
     (a larger jump is a loss of stability of the assembly, and at a peak no equilibrium is
     found anyway). A failed relaxation leaves advance's failure, the one that is
-    classified. Returns the result and the number of sub-steps solved."""
+    classified. No detachment rounds (solve_detaching): spheres the relaxation leaves
+    without a loaded contact detach after it (_stages), and on the measured loose starts
+    the rounds changed nothing while at a peak they doubled the relaxation's cost. Returns
+    the result and the number of sub-steps solved."""
     res, pieces = advance(model, settings, ws, eq, start, target, settings.max_halvings)
     if res.converged or settings.snap_through != "relax" or res.reason == "wall-clock limit":
         return res, pieces
-    relaxed = solve_detaching(model, settings, ws, eq, target, relax=True)
+    relaxed = solve_stage(
+        model,
+        settings,
+        ws,
+        eq,
+        target.stress,
+        strain_control=target.strain_control,
+        target_strain=target.strain,
+        relax=True,
+    )
     if not relaxed.converged and relaxed.reason == "wall-clock limit":
         relaxed.iterations += res.iterations
         return relaxed, pieces
@@ -254,19 +266,13 @@ MAX_DETACH_ROUNDS = 4
 
 
 def solve_detaching(
-    model: Model,
-    settings: Settings,
-    ws: Workspace,
-    eq: Equilibrium,
-    target: StageTarget,
-    relax: bool = False,
+    model: Model, settings: Settings, ws: Workspace, eq: Equilibrium, target: StageTarget
 ) -> StageResult:
     """One step to ``target``; if it finds no equilibrium and internal spheres have lost
     every contact in the last trial, hold them where they were (``ws.frozen``) and solve
     again — a singular system, not a loss of stability of the assembly. A detachment is
     kept only if it gives an equilibrium; otherwise the held set is restored and the
-    first failure returned (so halving sees the system as it was). ``relax``: relaxation
-    instead of Newton (solve_stage)."""
+    first failure returned (so halving sees the system as it was)."""
 
     def solve():
         return solve_stage(
@@ -277,7 +283,6 @@ def solve_detaching(
             target.stress,
             strain_control=target.strain_control,
             target_strain=target.strain,
-            relax=relax,
         )
 
     def lost_in(st):  # moving internal spheres without a touching contact in state st
