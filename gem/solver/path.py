@@ -217,6 +217,20 @@ def advance(
     return piece, pieces
 
 
+def solve_to(model, settings, ws, eq, target: StageTarget, relax: bool = False) -> StageResult:
+    """solve_stage from ``eq`` to a :class:`StageTarget` (its stresses and strain control)."""
+    return solve_stage(
+        model,
+        settings,
+        ws,
+        eq,
+        target.stress,
+        strain_control=target.strain_control,
+        target_strain=target.strain,
+        relax=relax,
+    )
+
+
 def reach(
     model: Model,
     settings: Settings,
@@ -241,16 +255,7 @@ def reach(
     res, pieces = advance(model, settings, ws, eq, start, target, settings.max_halvings)
     if res.converged or settings.snap_through != "relax" or res.reason == "wall-clock limit":
         return res, pieces
-    relaxed = solve_stage(
-        model,
-        settings,
-        ws,
-        eq,
-        target.stress,
-        strain_control=target.strain_control,
-        target_strain=target.strain,
-        relax=True,
-    )
+    relaxed = solve_to(model, settings, ws, eq, target, relax=True)
     if not relaxed.converged and relaxed.reason == "wall-clock limit":
         relaxed.iterations += res.iterations
         return relaxed, pieces
@@ -275,15 +280,7 @@ def solve_detaching(
     first failure returned (so halving sees the system as it was)."""
 
     def solve():
-        return solve_stage(
-            model,
-            settings,
-            ws,
-            eq,
-            target.stress,
-            strain_control=target.strain_control,
-            target_strain=target.strain,
-        )
+        return solve_to(model, settings, ws, eq, target)
 
     def lost_in(st):  # moving internal spheres without a touching contact in state st
         return ~model.boundary & ~ws.frozen & (touching_contacts(model, st.pairs, st.contacts) == 0)
