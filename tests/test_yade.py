@@ -335,3 +335,31 @@ def test_fcc14_matches_gem_through_first_slip(tmp_path, mu):
     for col in ("ex", "ey", "ez"):
         rel = ((y.loc[pre, col] - g.loc[pre, col]) / g.loc[pre, col]).abs()
         assert rel.max() < 0.02, (col, rel.idxmax(), rel.max())
+
+
+@needs_yade
+def test_random141_loose_start_follows_yade_through_its_snap_through(tmp_path):
+    """Problem: random141 with kn = 3000 (its first load steps a third as deep against the
+    stiffness as the shipped scene's), 100 consolidation and 10 shear stages. The packing
+    as given is not rigid under them: GEM has no quasi-static equilibrium at stage 2 and
+    relaxes through it (docs/model.md, "Snap-through: relaxation"); YADE moves through it
+    dynamically. Answer: both reach all 110 stages, GEM's stage 2 is marked relaxed, and
+    the strains agree at every stage within the DEM method bound of
+    gem/compare/tolerances.toml (dem_vs_gem, whole path, *_rel_max = 1e-2; measured
+    4.9e-5 … 7.1e-4). A relaxation that lands elsewhere fails it: the one that left three
+    spheres detached was 1.9e-2 (γoct) to 4.6e-2 (εy) off over these stages."""
+    from gem.core.scene import load_scene
+    from gem.engines import run
+
+    scene = load_scene(
+        ROOT / "reference_runs" / "scenes" / "random141.toml",
+        ["contact.kn=3000", "loading.max_stages=10"],
+    )
+    y = pd.read_csv(run(scene, "yade", tmp_path / "yade") / "stages.csv").set_index("stage")
+    g_dir = run(scene, "gem", tmp_path / "gem")
+    g = pd.read_csv(g_dir / "stages.csv").set_index("stage")
+    assert len(y) == len(g) == 110
+    assert 2 in json.loads((g_dir / "meta.json").read_text())["model"]["relaxed_stages"]
+    for col in ("ex", "ey", "ez", "eps_v", "gamma_oct"):
+        rel = (g[col] - y[col]).abs().max() / y[col].abs().max()
+        assert rel < 1e-2, (col, rel)
