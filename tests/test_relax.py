@@ -49,7 +49,7 @@ class Cubic:
     def jacobian(self, z, state):
         return np.array([[3.0 * z[0] ** 2 - 1.0]])
 
-    def damping(self, z, state):
+    def damping(self, diagonal):
         return np.array([2.0])
 
     def limit_step(self, z, dz):

@@ -11,8 +11,8 @@ A *problem* supplies (as DOLFINx splits NonlinearProblem from NewtonSolver):
   stage problem: same candidate list and same stick/slip/open status of every contact);
 - optionally ``preconditioner(z, state)``: a symmetric positive definite matrix for an
   iterative linear solver to build its preconditioner on (PETSc's P beside A);
-- for :func:`relax` only, ``damping(z, state)``: the diagonal of a pseudo-mass matrix, with
-  the signs of the Jacobian's diagonal.
+- for :func:`relax` only, ``damping(diagonal)``: the diagonal of a pseudo-mass matrix, with
+  the signs of the Jacobian's diagonal (given: the one at the start).
 
 Modified Newton (``reuse_factor``): while the key stays the one of the factorisation
 kept by the linear solver — across iterations *and* calls — a step is one
@@ -286,14 +286,14 @@ def relax(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
     δ starts at 1 (for M the size of the Jacobian's diagonal, about half a Newton step) and
     is multiplied after every step by the residuals' ratio r_old / r_new clipped to
     RELAX_STEP_RANGE, so once the motion settles the steps become Newton's and converge
-    quadratically. M is the
-    problem's ``damping`` (its own choice of drag); the result's equilibrium is judged on
-    the unchanged residual and tolerance. Gives up after ``relax_iterations`` steps, after
+    quadratically. M is the problem's ``damping`` of the Jacobian's diagonal at the start
+    (its own choice of drag); the result's equilibrium is judged on the unchanged residual
+    and tolerance. Gives up after ``relax_iterations`` steps, after
     ``relax_stall`` steps without a new least residual, at the problem's stop_reason, or at
     the deadline."""
     z = np.array(z0, float)
     state = problem.evaluate(z)
-    mass = np.asarray(problem.damping(z, state), float)
+    mass = None  # from the first Jacobian's diagonal
     delta = 1.0
     history: list = []
     it = 0
@@ -314,7 +314,10 @@ def relax(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
         if ended is not None:
             return ended
         r = state.norm
-        A = shifted(problem.jacobian(z, state), mass / delta)
+        J = problem.jacobian(z, state)
+        if mass is None:
+            mass = np.asarray(problem.damping(J.diagonal()), float)
+        A = shifted(J, mass / delta)
         linear.key = None  # a new matrix every step
         precond = None
         if getattr(linear, "iterative", False) and hasattr(problem, "preconditioner"):

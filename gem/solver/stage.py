@@ -538,16 +538,17 @@ class StageProblem:
         )
         return b"%d:" % self.pattern.serial + status.tobytes() + self.strain_control.tobytes()
 
-    def damping(self, z, state: StageState) -> np.ndarray:
-        """The pseudo-mass of a relaxation (newton.relax), with the Jacobian's signs: the
-        same drag on every free DOF — the median of the Jacobian's free diagonal, a typical
-        sphere's contact stiffness — as damped DEM slows every sphere alike; on the strain
+    def damping(self, diagonal: np.ndarray) -> np.ndarray:
+        """The pseudo-mass of a relaxation (newton.relax), from the Jacobian's ``diagonal``
+        at its start and with its signs: the same drag on every free DOF — the median of
+        the free diagonal, a typical sphere's contact stiffness — as damped DEM slows every
+        sphere alike; on the strain
         rows the Jacobian's own diagonal (the boundary's stiffness, as a DEM servo moves the
         walls by the stress error over a modulus). Why not the Jacobian's diagonal on the
         free rows too: a sphere losing its contacts then loses its drag, races ahead, and
         limit_step shrinks everybody's step with it (random141 with kn = 3000: 322 steps
         against 16; with iso_increment = 0.004 no rest in 1000 steps against 82)."""
-        d = np.array(self.jacobian(z, state).diagonal(), float)
+        d = np.array(diagonal, float)
         nf = self.dofs.n_free
         if nf:
             # free rows of the Jacobian are −TᵀKT: a negative diagonal
@@ -610,9 +611,10 @@ def solve_stage(
     iterations = 0
     for _extension in range(MAX_CANDIDATE_EXTENSIONS + 1):
         prob = StageProblem(model, settings, ws, eq, pairs, target, strain_control, target_strain)
-        z0 = prob.initial_guess()  # the retry below has the same (same eq, target, unknowns)
+        # relaxation: from rest at the last equilibrium; Newton: from the predictor (the
+        # retry below has the same: same eq, target, unknowns)
+        z0 = prob.start() if relax else prob.initial_guess()
         if relax:
-            z0 = prob.start()  # at rest at the last equilibrium
             res = newton.relax(prob, z0, opts, ws.linear)
         else:
             res = newton.solve(prob, z0, opts, ws.linear)
