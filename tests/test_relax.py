@@ -166,3 +166,23 @@ def test_where_no_equilibrium_exists_relaxation_changes_nothing():
     assert a["stress_ratio"].iloc[-1] == b["stress_ratio"].iloc[-1]
     assert ma["end_of_path"]["relaxation"].startswith("no rest")
     assert ma["model"]["relaxed_stages"] == []
+
+
+def test_relax_departs_from_an_unstable_rest_point_to_either_side():
+    """The cubic's middle root z_u = −0.3389… is unstable for the damped motion 2 ż = −F
+    (F'(z_u) = −0.655: a disturbance grows at the rate |F'| / M = 0.328). Newton from
+    z_u + 1e-8 goes back to z_u; relax with depart = 0.328 from z_u ± 1e-8 moves away and
+    comes to rest at the stable root on that side, the largest (1.1254…) above and the
+    smallest (−0.7864…) below."""
+    roots = np.sort(np.roots([1.0, 0.0, -1.0, -C]).real)
+    z_u = roots[1]
+    rate = -(3.0 * z_u**2 - 1.0) / 2.0
+    solver = LinearSolver("lapack-lu")
+    back = newton.solve(Cubic(), np.array([z_u + 1e-8]), SETTINGS, solver)
+    assert back.converged
+    assert_allclose(back.z[0], z_u, rtol=0, atol=1e-11)
+    for side, root in ((1.0, roots[-1]), (-1.0, roots[0])):
+        res = newton.relax(Cubic(), np.array([z_u + side * 1e-8]), SETTINGS, solver, rate)
+        assert res.converged, res.reason
+        assert_allclose(res.z[0], root, rtol=0, atol=1e-11)
+        assert 3.0 * res.z[0] ** 2 - 1.0 > 0  # stable

@@ -363,3 +363,27 @@ def test_random141_loose_start_follows_yade_through_its_snap_through(tmp_path):
     for col in ("ex", "ey", "ez", "eps_v", "gamma_oct"):
         rel = (g[col] - y[col]).abs().max() / y[col].abs().max()
         assert rel < 1e-2, (col, rel)
+
+
+@needs_yade
+def test_fcc14_rough_leaves_the_unstable_equilibrium_on_yades_branch(tmp_path):
+    """Problem: fcc14, μσ = 0, friction 45°. At stage 163 Newton's equilibrium (28
+    contacts, 16 sliding) is unstable for damped motion, and the path that continues it
+    ends at a peak at 166 (docs/model.md, "Unstable equilibria"). Answer: with
+    gem.unstable = "leave", GEM's stages 163–166 have YADE's contact statuses there —
+    24 contacts of which 4, 4, 8, 8 slide (the other branch keeps 28 and 16) — and both
+    complete the path at 167. The strains there are not held to the quasi-static bound: the
+    equilibrium a jump lands on depends on the damping (measured: εx 4 % apart at 163)."""
+    from gem.core.scene import load_scene
+    from gem.engines import run
+
+    scene = load_scene(FCC14, ["loading.mu_sigma=0", "contact.friction_deg=45"])
+    y = pd.read_csv(run(scene, "yade", tmp_path / "yade") / "stages.csv").set_index("stage")
+    leave = load_scene(
+        FCC14, ["loading.mu_sigma=0", "contact.friction_deg=45", "gem.unstable=leave"]
+    )
+    g = pd.read_csv(run(leave, "gem", tmp_path / "gem") / "stages.csv").set_index("stage")
+    assert y.index.max() == g.index.max() == 167
+    statuses = ["n_contacts", "n_sliding"]
+    assert g.loc[163:166, statuses].equals(y.loc[163:166, statuses])
+    assert g.loc[163:166, "n_contacts"].tolist() == [24] * 4

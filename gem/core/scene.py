@@ -196,6 +196,15 @@ SCHEMA: dict[str, Any] = {
             "through the snap-through to the equilibrium damped motion comes to rest at (as "
             "damped DEM does; stages.csv relaxed = 1), or end the path there",
         ),
+        "unstable": Key(
+            "keep",
+            str,
+            one_of("keep", "leave"),
+            "a converged stage at an equilibrium that damped motion would not stay at (an "
+            "eigenvalue of the damped tangent with a negative real part; up to 600 unknowns): "
+            "keep it (Newton's answer), or leave it by relaxation along its fastest-growing "
+            "mode to where the motion comes to rest (stages.csv relaxed = 1)",
+        ),
         "linear_solver": Key(
             "auto",
             str,

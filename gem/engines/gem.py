@@ -77,6 +77,7 @@ def solver_settings(scene) -> Settings:
         path_tolerance=g["path_tolerance"],
         linear_solver=g["linear_solver"],
         snap_through=g["snap_through"],
+        unstable=g["unstable"],
         deadline=time.monotonic() + g["timeout_s"] if g.get("timeout_s") else None,
     )
 
@@ -260,6 +261,7 @@ def simulate_tables(scene, *, progress: bool | None = None):
             ),
             dissipation=eq.dissipation,
             relaxed=int(out.relaxed),
+            departed=out.departed,
         )
         previous = now
         rows.append(row)
@@ -303,6 +305,8 @@ def simulate_tables(scene, *, progress: bool | None = None):
             "detached_spheres": [s for s in detached_spans if s["spheres"]],
             # stages reached by relaxation through a snap-through (gem.snap_through)
             "relaxed_stages": [int(r["stage"]) for r in rows if r["relaxed"]],
+            # ...of them, stages whose Newton equilibrium was unstable and left (gem.unstable)
+            "unstable_left_stages": [int(r["stage"]) for r in rows if r["departed"]],
             "regularised_linear_solves": ws.linear.regularised,
             # a packing with no contact: the isotropic strain of every sphere that closed its
             # first gap before stage 1 (included in the strains recorded; null: none needed)

@@ -266,6 +266,10 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
 # the residual falls and shrinks as it rises, by the residuals' ratio clipped to this range)
 RELAX_STEP_RANGE = (0.5, 2.0)
 RELAX_STEP_MAX = 1e14  # M/δ below round-off of J: a Newton step
+# Departure from an unstable rest point (relax's ``depart``): δ·λ per step, and the rise of
+# the residual over its start that shows the motion has left the rest point
+DEPART_STEP = 0.5
+DEPART_RISE = 10.0
 
 
 def shifted(J, d):
@@ -277,7 +281,9 @@ def shifted(J, d):
     return (J + sp.diags(d, format=J.format)).asformat(J.format)
 
 
-def relax(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonResult:
+def relax(
+    problem, z0: np.ndarray, settings: NewtonSettings, linear, depart: float | None = None
+) -> NewtonResult:
     """The equilibrium that the damped motion M ż = −F(z) comes to rest at, from z0:
     pseudo-transient continuation (Kelley & Keyes, SIAM J. Numer. Anal. 35, 1998), for
     when Newton's path has no continuation to it (a snap-through, where damped dynamics
@@ -290,18 +296,30 @@ def relax(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
     (its own choice of drag); the result's equilibrium is judged on the unchanged residual
     and tolerance. Gives up after ``relax_iterations`` steps, after
     ``relax_stall`` steps without a new least residual, at the problem's stop_reason, or at
-    the deadline."""
+    the deadline.
+
+    ``depart``: z0 is a small disturbance of an unstable rest point along a mode that grows
+    at this rate (an eigenvalue −λ of −M⁻¹J, in the units of δ). The motion then has to move
+    away first, and the residual rises while it does: δ is held at DEPART_STEP / λ (each
+    step then multiplies the disturbance by 1 / (1 − DEPART_STEP) = 2; a larger δ would
+    steer Newton back to the rest point, a smaller one crawl) until the residual has risen
+    DEPART_RISE-fold and fallen back below half its peak; from there on, as above, with the
+    stall count starting there."""
     z = np.array(z0, float)
     state = problem.evaluate(z)
     mass = None  # from the first Jacobian's diagonal
-    delta = 1.0
+    delta = 1.0 if depart is None else DEPART_STEP / depart
+    departing = depart is not None
     history: list = []
     it = 0
+    since = 0  # the stall window counts from here (the end of a departure)
 
     def give_up(r):
         if it >= settings.relax_iterations:
             return f"no rest in {settings.relax_iterations} pseudo-time steps (residual {r:.2e})"
-        best_at = int(np.argmin(history))  # the first of the least residuals
+        if departing:
+            return ""
+        best_at = since + int(np.argmin(history[since:]))  # the first of the least residuals
         if it - best_at >= settings.relax_stall:
             return (
                 f"no rest: the residual has not fallen below {history[best_at]:.2e} in "
@@ -330,5 +348,10 @@ def relax(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
         z = z + problem.limit_step(z, dz)
         state = problem.evaluate(z)
         it += 1
+        if departing:
+            peak = max(history)
+            if peak > DEPART_RISE * history[0] and state.norm < 0.5 * peak:
+                departing, since = False, it
+            continue
         lo, hi = RELAX_STEP_RANGE
         delta = min(delta * min(max(r / max(state.norm, 1e-300), lo), hi), RELAX_STEP_MAX)

@@ -19,6 +19,7 @@ import numpy as np
 from gem.solver import assembly, kinematics
 from gem.solver.linear import LinearSolver, choose, single_blas_thread
 from gem.solver.settings import Settings
+from gem.solver.stability import unstable_mode
 from gem.solver.stage import (
     Equilibrium,
     Model,
@@ -143,6 +144,7 @@ class StageOutcome:
     end: tuple | None = None  # a failed stage: (reason, details) from classify_failure
     relaxed: bool = False  # reached by relaxation through a snap-through (reach)
     relax_failure: str = ""  # a failed stage: why its relaxation failed too (reach)
+    departed: int = 0  # unstable equilibria left by relaxation in the stage (leave_unstable)
 
 
 def advance(
@@ -217,7 +219,9 @@ def advance(
     return piece, pieces
 
 
-def solve_to(model, settings, ws, eq, target: StageTarget, relax: bool = False) -> StageResult:
+def solve_to(
+    model, settings, ws, eq, target: StageTarget, relax: bool = False, depart=None
+) -> StageResult:
     """solve_stage from ``eq`` to a :class:`StageTarget` (its stresses and strain control)."""
     return solve_stage(
         model,
@@ -228,7 +232,35 @@ def solve_to(model, settings, ws, eq, target: StageTarget, relax: bool = False) 
         strain_control=target.strain_control,
         target_strain=target.strain,
         relax=relax,
+        depart=depart,
     )
+
+
+MAX_DEPARTURES = 3
+
+
+def leave_unstable(
+    model: Model, settings: Settings, ws: Workspace, res: StageResult, target: StageTarget
+) -> StageResult:
+    """A converged stage whose equilibrium damped motion would not stay at (stability.
+    unstable_mode) is relaxed on from there, disturbed along its fastest-growing mode, to the
+    equilibrium at the same target that the motion comes to rest at — as damped DEM leaves
+    it, where Newton stays (fcc14 μσ = 0 with friction 45°: Newton's stage 163 has two
+    growing modes, and the path it continues ends at a peak at stage 166, where YADE and
+    LIGGGHTS go on to 167). At most MAX_DEPARTURES in a row; a departure that finds no rest
+    keeps Newton's equilibrium. ``res.departed`` counts the departures taken."""
+    for _ in range(MAX_DEPARTURES):
+        mode = unstable_mode(model, settings, ws, res.equilibrium, target)
+        if mode is None:
+            break
+        left = solve_to(model, settings, ws, res.equilibrium, target, relax=True, depart=mode)
+        if not left.converged:
+            res.iterations += left.iterations
+            break
+        left.iterations += res.iterations
+        left.departed = res.departed + 1
+        res = left
+    return res
 
 
 def reach(
@@ -367,6 +399,8 @@ def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
                 target, strain=np.where(target.strain_control, base + target.strain, 0.0)
             )
         res, pieces = reach(model, settings, ws, eq, start, target)
+        if res.converged and settings.unstable == "leave":
+            res = leave_unstable(model, settings, ws, res, target)
         detached = ws.frozen.copy()  # spheres that lost their contacts within the stage
         if res.converged:
             new = res.equilibrium
@@ -409,6 +443,7 @@ def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
             detached=np.flatnonzero(detached),
             relaxed=res.relaxed,
             relax_failure=res.relax_failure,
+            departed=res.departed,
         )
         if not res.converged and res.reason != "wall-clock limit":
             try:

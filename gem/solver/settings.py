@@ -26,4 +26,7 @@ class Settings:
     # a stage without a quasi-static equilibrium: "relax" through the snap-through to the
     # equilibrium damped motion comes to rest at (path.reach), or "end" the path there
     snap_through: str = "relax"
+    # a converged stage at an equilibrium damped motion would not stay at: "keep" it (Newton's
+    # answer), or "leave" it by relaxation along its fastest-growing mode (path.leave_unstable)
+    unstable: str = "keep"
     deadline: float | None = None  # time.monotonic() at which to give up

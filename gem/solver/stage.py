@@ -90,6 +90,7 @@ class StageResult:
     coarse: int = 0  # pieces kept whole although their slip turn exceeds path_tolerance
     relaxed: bool = False  # reached by relaxation (newton.relax) through a snap-through
     relax_failure: str = ""  # a failed stage: why its relaxation found no equilibrium either
+    departed: int = 0  # unstable equilibria left by relaxation on the way (path.leave_unstable)
 
 
 @dataclass
@@ -572,6 +573,10 @@ class StageProblem:
         return ""
 
 
+# The disturbance of an unstable rest point that a departure starts from (solve_stage's
+# depart), in units of the smallest radius along a mode scaled to 1: far below any
+# overlap (1e-4 r and more on the shipped scenes), far above round-off
+DISTURBANCE = 1e-8
 MAX_CANDIDATE_EXTENSIONS = 50
 AT_LIMIT = 1e-9  # relative distance to the Coulomb limit of a contact that slides on
 # β of StageProblem.newton_contacts for sparse systems: random1k's first consolidation
@@ -590,10 +595,14 @@ def solve_stage(
     strain_control: np.ndarray | None = None,
     target_strain: np.ndarray | None = None,
     relax: bool = False,
+    depart: tuple[float, np.ndarray] | None = None,
 ) -> StageResult:
     """Newton–Raphson from ``eq`` to the equilibrium with normal stresses ``target``;
     ``relax``: relaxation (newton.relax) from ``eq`` instead, an equilibrium that need not
-    continue the last one (so the snap-through test below does not apply).
+    continue the last one (so the snap-through test below does not apply); ``depart``
+    (with ``relax``): ``eq`` is an unstable rest point at ``target`` and (rate, mode) its
+    fastest-growing mode (gem.solver.stability): the relaxation starts from ``eq`` disturbed
+    by DISTURBANCE·r_min along the mode, so the motion leaves it as damped motion would.
 
     The candidate list (pairs within ``candidate_margin`` at the start) is extended by every
     contact found closed in the converged state outside it, and the stage is solved again
@@ -614,7 +623,10 @@ def solve_stage(
         # relaxation: from rest at the last equilibrium; Newton: from the predictor (the
         # retry below has the same: same eq, target, unknowns)
         z0 = prob.start() if relax else prob.initial_guess()
-        if relax:
+        if relax and depart is not None:
+            rate, mode = depart
+            res = newton.relax(prob, z0 + DISTURBANCE * model.r_min * mode, opts, ws.linear, rate)
+        elif relax:
             res = newton.relax(prob, z0, opts, ws.linear)
         else:
             res = newton.solve(prob, z0, opts, ws.linear)

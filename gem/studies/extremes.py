@@ -55,6 +55,11 @@ ROWS = [
     Row("friction 0°", "frictionless", ("contact.friction_deg=0.0",)),
     Row("friction 1e-3°", "almost frictionless", ("contact.friction_deg=0.001",)),
     Row("friction 45°", "rough", ("contact.friction_deg=45.0",)),
+    Row(
+        "friction 45°, unstable left",
+        "rough, GEM leaving equilibria damped motion would not stay at (gem.unstable = leave)",
+        ("contact.friction_deg=45.0", "gem.unstable=leave"),
+    ),
     Row("friction 89°", "nearly no sliding", ("contact.friction_deg=89.0",)),
     Row("kn/(p0·d) = 10", "very soft springs (overlaps 10 % of d)", _stiffness(10.0)),
     Row("kn/(p0·d) = 1e6", "very stiff springs (overlaps 1e-6 of d)", _stiffness(1e6)),
@@ -218,7 +223,10 @@ def cell_point(row: Row, engine: str, tmp: Path, timeout_s: float):
 def inspect_cell(run) -> dict:
     """Runs in the sweep task while the run directory exists: outcome text and NaN check."""
     text, n = describe(run)
-    return {"outcome": text, "nan": _has_nan(run.path)}
+    st = run.stages
+    # contacts and sliding contacts per stage (branch_note): not among the sweep's columns
+    statuses = st[["stage", "n_contacts", "n_sliding"]].to_numpy().tolist() if n else []
+    return {"outcome": text, "nan": _has_nan(run.path), "statuses": statuses}
 
 
 def cell_from(rec: dict) -> Cell:
@@ -234,6 +242,7 @@ def cell_from(rec: dict) -> Cell:
             "effort": rec["effort"] if n else 0,
             "last_gamma": float(stages["gamma_oct"].iloc[-1]) if n else math.nan,
             "stages": stages,
+            "statuses": {int(k): (int(c), int(sl)) for k, c, sl in rec.get("statuses", [])},
         }
         nan = rec["nan"]
         outcome = ("NaN IN OUTPUT; " if nan else "") + rec["outcome"]
@@ -282,6 +291,33 @@ def model_costs(cells: dict) -> list[str]:
                 f"{c.seconds:.1f} s vs {ref.seconds:.1f} s."
             )
     return out
+
+
+def branch_note(cells: dict, engines) -> list[str]:
+    """Where the two friction-45° GEM runs (Newton's equilibria kept / unstable ones left)
+    part, and which branch each DEM engine is on there: contacts and sliding contacts."""
+    kept = cells.get(("friction 45°", "gem"))
+    left = cells.get(("friction 45°, unstable left", "gem"))
+    if not (kept and left and kept.stages and left.stages):
+        return []
+    a, b = kept.extra["statuses"], left.extra["statuses"]
+    apart = sorted(k for k in set(a) & set(b) if a[k] != b[k])
+    if not apart:
+        return []
+    s = apart[0]
+    where = [f"GEM keeping {a[s][0]} contacts / {a[s][1]} sliding"]
+    where.append(f"GEM leaving {b[s][0]} / {b[s][1]}")
+    for e in engines:
+        c = cells.get(("friction 45°", e))
+        if e != "gem" and c and c.stages:
+            at = c.extra["statuses"].get(s)
+            where.append(f"{e} {at[0]} / {at[1]}" if at else f"{e} –")
+    return [
+        f"- **friction 45°**: the two GEM runs part at stage {s}, where Newton's equilibrium is "
+        'unstable for damped motion (docs/model.md, "Unstable equilibria"): '
+        + "; ".join(where)
+        + "."
+    ]
 
 
 def main(argv=None) -> int:
@@ -344,6 +380,7 @@ def main(argv=None) -> int:
             )
         lines.append("")
     lines += model_costs(cells)
+    lines += branch_note(cells, engines)
     bad = [k for k, c in cells.items() if not c.ok]
     if bad:
         lines += ["", "**Workbench failures:** " + ", ".join(f"{r} on {e}" for r, e in bad)]
