@@ -153,3 +153,19 @@ def test_servo_diagnosis_of_a_stage_not_reached(changes, checks, says):
         assert out == detail
     else:
         assert says in out and ("servo_gain" in out) == (says == "the servo hunts")
+
+
+def test_servo_diagnosis_when_the_stress_is_already_at_its_target():
+    """LIGGGHTS on random141 with kn = 3000 (measured): stage 1 is not reached although its
+    stress error is 1.3e-14 against a tolerance of 2e-4; the 23 997 sign changes in 10 000
+    checks are the round-off of that error, not a hunting servo, and a lower gain does not
+    settle it (gain 0.2 measured). The diagnosis says the stress is met and the motion is
+    not, and names no servo remedy; above its tolerance the same count is hunting."""
+    from gem.engines.dem import servo_diagnosis
+
+    tail = ", unbalanced 1.2e-11, dashpot ratio 0.0831 after 200000 steps; "
+    tail += "servo error sign changes 23997 in 10000 checks"
+    met = servo_diagnosis("stage 1: stress error 1.3e-14 (tolerance 0.0002)" + tail, "liggghts")
+    assert "the stress is at its target" in met and "servo_gain" not in met
+    off = servo_diagnosis("stage 1: stress error 0.003 (tolerance 0.0002)" + tail, "liggghts")
+    assert "the servo hunts" in off and "servo_gain" in off

@@ -254,6 +254,8 @@ def assemble(
 
 SERVO_SIGN_CHANGES = re.compile(r"servo error sign changes (\d+) in ([\d.]+) checks")
 HUNTING_CHECKS = 20  # checks a stage must have run before its sign changes say anything
+# the LIGGGHTS deck's detail: the stress error and its tolerance at the last check
+STRESS_MET = re.compile(r"stress error ([-+\d.eE]+) \(tolerance ([-+\d.eE]+)\)")
 
 
 def servo_diagnosis(detail: str, engine: str) -> str:
@@ -266,6 +268,16 @@ def servo_diagnosis(detail: str, engine: str) -> str:
     m = SERVO_SIGN_CHANGES.search(detail)
     if not m:
         return detail
+    met = STRESS_MET.search(detail)
+    if met and float(met.group(1)) <= float(met.group(2)):
+        # the error's sign is round-off once it is inside its tolerance (random141 with
+        # kn = 3000: 23 997 sign changes of a 1e-14 error in 10 000 checks)
+        return detail + (
+            " -- the stress is at its target, so the servo is not what keeps the stage "
+            "open: the motion has not settled (the unbalanced or dashpot ratio is above its "
+            "tolerance; measured on random141 with kn = 3000: spheres whose contacts carry "
+            "no load spin on, with nothing to damp them)"
+        )
     changes, checks = int(m.group(1)), float(m.group(2))
     if checks >= HUNTING_CHECKS and changes >= checks:
         return detail + (
