@@ -24,9 +24,10 @@ Conventions translated here (and tested in tests/test_liggghts.py):
   dashpot is part of LIGGGHTS' Coulomb cap, so it is off by default; the tangential
   dashpot (not in the cap; damps spins) and ``fix viscous`` (translations) do the work.
   A stage is recorded when stress error, unbalanced-force ratio and dashpot-force ratio
-  are within tolerance; the state is then quenched (velocities and spins set to zero,
-  forces re-evaluated) so the recorded contact forces are the springs alone, sliding
-  contacts exactly at the cap.
+  (fastest sphere; not the spin of a sphere with fewer than two contacts, which carries
+  no load and whose spin nothing damps) are within tolerance; the state is then quenched
+  (velocities and spins set to zero, forces re-evaluated) so the recorded contact forces
+  are the springs alone, sliding contacts exactly at the cap.
 """
 
 from __future__ import annotations
