@@ -99,3 +99,18 @@ def test_leaving_the_unstable_equilibrium_completes_the_path_on_yades_branch(bot
     numbers = stages.select_dtypes("number").drop(columns=["mu_sigma"])
     assert np.isfinite(numbers.to_numpy(float)).all()
     assert np.isfinite(contacts.select_dtypes("number").to_numpy(float)).all()
+
+
+def test_meta_says_where_the_stability_test_ran(both):
+    """meta model.stability_test: every converged stage of fcc14 (39 unknowns) with
+    "leave"; not run with "keep"; and not run, saying why, where the system is above
+    STABILITY_UP_TO unknowns (random1k: 3039), whose Newton equilibria are then kept."""
+    assert both["leave"][2]["model"]["stability_test"] == "every converged stage"
+    assert both["keep"][2]["model"]["stability_test"].startswith("not run (gem.unstable")
+    scene = load_scene(
+        ROOT / "reference_runs" / "scenes" / "random1k.toml",
+        ["loading.iso_increment=1.0", "loading.max_stages=1", "gem.unstable=leave"],
+    )
+    _, _, meta = simulate(scene, progress=False)
+    assert meta["model"]["stability_test"].startswith("not run: 3039 unknowns")
+    assert meta["model"]["unstable_left_stages"] == []

@@ -140,6 +140,20 @@ def scene_path(scene, packing, targets, ws=None, model=None, settings=None):
         yield out, model
 
 
+def stability_test(settings, ws) -> str:
+    """What gem.unstable = "leave" did about each converged stage (meta model.stability_test)."""
+    from gem.solver.stability import STABILITY_UP_TO
+
+    if settings.unstable != "leave":
+        return "not run (gem.unstable = keep)"
+    if ws.dofs.size > STABILITY_UP_TO:
+        return (
+            f"not run: {ws.dofs.size} unknowns, above the {STABILITY_UP_TO} whose eigenvalues "
+            "are computed; Newton's equilibria are kept"
+        )
+    return "every converged stage"
+
+
 def end_of_path(scene, targets, last_ok: int) -> tuple[str, str]:
     load = scene.data["loading"]
     n_shear = int((targets["phase"].to_numpy() == "shear").sum())
@@ -307,6 +321,7 @@ def simulate_tables(scene, *, progress: bool | None = None):
             "relaxed_stages": [int(r["stage"]) for r in rows if r["relaxed"]],
             # ...of them, stages whose Newton equilibrium was unstable and left (gem.unstable)
             "unstable_left_stages": [int(r["stage"]) for r in rows if r["departed"]],
+            "stability_test": stability_test(settings, ws),
             "regularised_linear_solves": ws.linear.regularised,
             # a packing with no contact: the isotropic strain of every sphere that closed its
             # first gap before stage 1 (included in the strains recorded; null: none needed)
