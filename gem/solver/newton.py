@@ -299,7 +299,7 @@ def relax(
     the deadline.
 
     ``depart``: z0 is a small disturbance of an unstable rest point along a mode that grows
-    at this rate (an eigenvalue −λ of −M⁻¹J, in the units of δ). The motion then has to move
+    at this rate λ (M⁻¹J has the eigenvalue −λ there; in the units of δ). The motion has to move
     away first, and the residual rises while it does: δ is held at DEPART_STEP / λ (each
     step then multiplies the disturbance by 1 / (1 − DEPART_STEP) = 2; a larger δ would
     steer Newton back to the rest point, a smaller one crawl) until the residual has risen

@@ -25,8 +25,9 @@ from gem.solver.settings import Settings
 
 # largest system whose eigenvalues are computed (dense LAPACK, about 0.1 s at this size)
 STABILITY_UP_TO = 600
-# growth rate (an eigenvalue of −M⁻¹J, whose stiff modes are O(1)) below which a mode is
-# taken as neutral: zero modes of held or barely loaded spheres come out at round-off
+# growth rate (minus an eigenvalue of M⁻¹J, whose stiff modes have eigenvalues of O(1))
+# below which a mode is taken as neutral: zero modes of barely loaded spheres come out at
+# round-off
 NEUTRAL_RATE = 1e-6
 
 
