@@ -274,9 +274,8 @@ def servo_diagnosis(detail: str, engine: str) -> str:
         # kn = 3000: 23 997 sign changes of a 1e-14 error in 10 000 checks)
         return detail + (
             " -- the stress is at its target, so the servo is not what keeps the stage "
-            "open: the motion has not settled (the unbalanced or dashpot ratio is above its "
-            "tolerance; measured on random141 with kn = 3000: spheres whose contacts carry "
-            "no load spin on, with nothing to damp them)"
+            "open: the balance or the motion has not settled (the unbalanced or the dashpot "
+            "ratio is above its tolerance)"
         )
     changes, checks = int(m.group(1)), float(m.group(2))
     if checks >= HUNTING_CHECKS and changes >= checks:

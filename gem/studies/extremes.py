@@ -221,7 +221,8 @@ def cell_point(row: Row, engine: str, tmp: Path, timeout_s: float):
 
 
 def inspect_cell(run) -> dict:
-    """Runs in the sweep task while the run directory exists: outcome text and NaN check."""
+    """Runs in the sweep task while the run directory exists: outcome text, NaN check, and
+    the contacts and sliding contacts of every stage."""
     text, n = describe(run)
     st = run.stages
     # contacts and sliding contacts per stage (branch_note): not among the sweep's columns
