@@ -28,7 +28,7 @@ from gem.core.scene import load_scene
 from gem.engines import gem as adapter
 from gem.engines.gem import simulate
 from gem.solver import path, stability
-from gem.solver.stage import StageProblem
+from gem.solver.stage import at_rest
 
 FCC14 = ROOT / "reference_runs" / "scenes" / "fcc14.toml"
 ROUGH = ["loading.mu_sigma=0", "contact.friction_deg=45"]
@@ -51,11 +51,8 @@ def test_stability_test_finds_the_first_unstable_equilibrium():
     assert found[162] is None
     rate, mode = found[163]
     assert rate > 0.05
-    prob = StageProblem(
-        model, settings, ws, eq, eq.pairs, target.stress, target.strain_control, target.strain
-    )
-    z = prob.start()
-    J = prob.jacobian(z, prob.evaluate(z))
+    prob, z, state = at_rest(model, settings, ws, eq, target)
+    J = prob.jacobian(z, state)
     J = J.toarray() if hasattr(J, "toarray") else J
     d = prob.damping(J.diagonal())
     growth = (J @ mode) / d

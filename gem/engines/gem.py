@@ -142,11 +142,11 @@ def scene_path(scene, packing, targets, ws=None, model=None, settings=None):
 
 def stability_test(settings, ws) -> str:
     """What gem.unstable = "leave" did about each converged stage (meta model.stability_test)."""
-    from gem.solver.stability import STABILITY_UP_TO
+    from gem.solver.stability import STABILITY_UP_TO, covers
 
     if settings.unstable != "leave":
         return "not run (gem.unstable = keep)"
-    if ws.dofs.size > STABILITY_UP_TO:
+    if not covers(ws):
         return (
             f"not run: {ws.dofs.size} unknowns, above the {STABILITY_UP_TO} whose eigenvalues "
             "are computed; Newton's equilibria are kept"

@@ -21,6 +21,7 @@ from gem.solver.linear import LinearSolver, choose, single_blas_thread
 from gem.solver.settings import Settings
 from gem.solver.stability import unstable_mode
 from gem.solver.stage import (
+    at_rest,
     Equilibrium,
     Model,
     StageResult,
@@ -466,11 +467,7 @@ def next_statuses(model: Model, settings: Settings, ws: Workspace, eq, target: S
     """Contact states one tangent (predictor) step from ``eq`` towards ``target``: the
     statuses the path takes after its next contact event (e.g. contacts reaching the
     Coulomb cone together). None when the step cannot be taken."""
-    prob = StageProblem(
-        model, settings, ws, eq, eq.pairs, target.stress, target.strain_control, target.strain
-    )
-    z0 = prob.start()
-    state = prob.evaluate(z0)
+    prob, z0, state = at_rest(model, settings, ws, eq, target)
     ws.linear.key = None
     dz = ws.linear.solve(prob.jacobian(z0, state), -state.residual)
     if dz is None or not np.all(np.isfinite(dz)):

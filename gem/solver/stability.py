@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gem.solver.stage import Equilibrium, Model, StageProblem, Workspace
+from gem.solver.stage import Equilibrium, Model, Workspace, at_rest
 from gem.solver.settings import Settings
 
 # largest system whose eigenvalues are computed (dense LAPACK, about 0.1 s at this size)
@@ -31,19 +31,20 @@ STABILITY_UP_TO = 600
 NEUTRAL_RATE = 1e-6
 
 
+def covers(ws: Workspace) -> bool:
+    """Whether :func:`unstable_mode` tests the stages of this workspace's system."""
+    return ws.dofs.size <= STABILITY_UP_TO
+
+
 def unstable_mode(model: Model, settings: Settings, ws: Workspace, eq: Equilibrium, target):
     """(rate, mode) of the fastest-growing mode of the damped motion about ``eq`` under the
     loads of ``target`` (a StageTarget), or None when ``eq`` is stable or the system has more
     than STABILITY_UP_TO unknowns. ``mode`` is in the stage unknowns, scaled to a largest
     entry of 1 and signed to continue the last step (else its largest entry positive)."""
     nf = ws.dofs.n_free
-    if nf == 0 or ws.dofs.size > STABILITY_UP_TO:
+    if nf == 0 or not covers(ws):
         return None
-    prob = StageProblem(
-        model, settings, ws, eq, eq.pairs, target.stress, target.strain_control, target.strain
-    )
-    z = prob.start()
-    state = prob.evaluate(z)
+    prob, z, state = at_rest(model, settings, ws, eq, target)
     J = prob.jacobian(z, state)
     J = J.toarray() if hasattr(J, "toarray") else np.array(J, float)
     K = -J[:nf, :nf]

@@ -573,6 +573,18 @@ class StageProblem:
         return ""
 
 
+def at_rest(model: Model, settings: Settings, ws: Workspace, eq: Equilibrium, target):
+    """The stage problem from ``eq`` towards ``target`` (a path.StageTarget: stresses and
+    strain control) on eq's own pairs, with its start (eq at rest) and the state there:
+    what a look from an equilibrium along the next load needs (its tangent step, its
+    stability)."""
+    prob = StageProblem(
+        model, settings, ws, eq, eq.pairs, target.stress, target.strain_control, target.strain
+    )
+    z = prob.start()
+    return prob, z, prob.evaluate(z)
+
+
 # The disturbance of an unstable rest point that a departure starts from (solve_stage's
 # depart), in units of the smallest radius along a mode scaled to 1: far below any
 # overlap (1e-4 r and more on the shipped scenes), far above round-off
