@@ -2,16 +2,18 @@
 searched, never where it goes.
 
 Exact statement checked: a path solved with the compiled halvings and with the Python
-loop of ``newton.backtrack`` alone (the problem without ``line_search``) is the same path
-bit for bit — every stage's stresses, strains, residual, Newton iterations and slip counts,
-and the end of the path with its residual history and tangent ratios — on fcc14 μσ = −1
-at 16× its increments (its last stage fails after hundreds of halved trial points) and
-on random141's first 40 stages (full steps taken almost always).
+loop of ``newton.backtrack`` alone (the problem without ``line_search``; Newton's own loop
+in Python in both runs, not gem.solver.dense_newton, which calls the halvings itself) is
+the same path bit for bit — every stage's stresses, strains, residual, Newton iterations
+and slip counts, and the end of the path with its residual history and tangent ratios —
+on fcc14 μσ = −1 at 16× its increments (its last stage fails after hundreds of halved
+trial points) and on random141's first 40 stages (full steps taken almost always).
 """
 
 import pytest
 
 from gem import api
+from gem.solver import dense_newton
 from gem.solver.stage import StageProblem
 from tests.conftest import ROOT
 
@@ -43,6 +45,7 @@ def test_same_path_with_and_without_the_compiled_halvings(scene, overrides, monk
         return compiled_search(self, *args)
 
     monkeypatch.setattr(StageProblem, "line_search", counted)
+    monkeypatch.setattr(dense_newton, "ENABLED", False)
     compiled, meta = _run(scene, overrides)
     if scene == "fcc14.toml":
         assert meta["end_reason"] == "peak" and len(searches) > 100

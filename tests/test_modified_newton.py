@@ -6,10 +6,11 @@ Exact statements checked:
 - its back-substitution is LAPACK's dgetrs, the routine ``scipy.linalg.lapack.dgetrs``
   calls: for random dense systems (n = 1, 7, 201) the same bits, and A x = b to round-off;
 - a path solved with the loop and with Newton's Python steps alone (the problem without
-  ``modified_steps``) is the same path bit for bit: every stage's stresses, strains,
-  residual, Newton iterations and slip counts, on fcc14 μσ = +1 (125 stages: slips from
-  stage 108, statuses changing inside stages) and on random141 (its first 150 stages:
-  sliding contacts in most of them).
+  ``modified_steps``; Newton's own loop in Python in both runs, not gem.solver.dense_newton,
+  which calls the compiled loop itself) is the same path bit for bit: every stage's
+  stresses, strains, residual, Newton iterations and slip counts, on fcc14 μσ = +1 (125
+  stages: slips from stage 108, statuses changing inside stages) and on random141 (its
+  first 150 stages: sliding contacts in most of them).
 """
 
 import numpy as np
@@ -17,7 +18,7 @@ import pytest
 from scipy.linalg import lapack
 
 from gem import api
-from gem.solver import modified_newton
+from gem.solver import dense_newton, modified_newton
 from gem.solver.stage import StageProblem
 from tests.conftest import ROOT
 
@@ -51,6 +52,7 @@ def _stages(scene, overrides):
     ],
 )
 def test_same_path_with_and_without_the_compiled_loop(scene, overrides, monkeypatch):
+    monkeypatch.setattr(dense_newton, "ENABLED", False)
     compiled, meta = _stages(scene, overrides)
     assert meta["timing"]["modified_steps"] > 0.5 * meta["timing"]["iterations"]
     monkeypatch.delattr(StageProblem, "modified_steps")

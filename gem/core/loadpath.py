@@ -33,6 +33,16 @@ def constant_p_rates(mu_sigma: float) -> tuple[float, float, float]:
 
 
 def stage_targets(scene) -> pd.DataFrame:
+    """:func:`target_columns` as a DataFrame."""
+    columns = target_columns(scene)
+    # text columns as lists, so pandas gives them its string dtype
+    return pd.DataFrame(
+        {k: v.tolist() if v.dtype == object else v for k, v in columns.items()},
+        columns=TARGET_COLUMNS,
+    )
+
+
+def target_columns(scene) -> dict[str, np.ndarray]:
     """All stage targets (compression positive), isotropic consolidation first.
 
     Consolidation: σ = k·iso_increment, the last stage exactly p0. Shear (``constant_p``,
@@ -47,6 +57,9 @@ def stage_targets(scene) -> pd.DataFrame:
     not depend on what consolidation produced), σx and σy are held at their targets, and
     ``target_sz`` repeats the last stress-controlled σz target (a placeholder: σz is an
     output). ``target_ez`` is 0.0 on stress-controlled stages (never NaN).
+
+    As {column: array} in TARGET_COLUMNS' order: GEM's adapter reads them as they are
+    (building the DataFrame took 0.6 ms, a thirtieth of a coarse fcc14 run).
     """
     load = scene.data["loading"] if hasattr(scene, "data") else scene["loading"]
     if load.get("control", "stress") == "mixed":
@@ -73,7 +86,7 @@ def _consolidation(load) -> list:
     return [("isotropic", s, s, s) for s in iso]
 
 
-def _mixed_targets(load) -> pd.DataFrame:
+def _mixed_targets(load) -> dict[str, np.ndarray]:
     """Consolidation to p0, then k = 1 … max_stages stages of Δεz = k·strain_increment with
     σx = σy = p0 held (mixed control is a triaxial path: the scene check enforces it)."""
     rows = _consolidation(load)
@@ -86,22 +99,18 @@ def _mixed_targets(load) -> pd.DataFrame:
     return _table(rows, control, target_ez)
 
 
-def _table(rows, control, target_ez) -> pd.DataFrame:
-    """The targets as columns (one frame from arrays: built row by row, pandas took a
-    millisecond, a thirtieth of a coarse fcc14 run)."""
+def _table(rows, control, target_ez) -> dict[str, np.ndarray]:
+    """The targets as columns."""
     stress = np.array([r[1:] for r in rows], dtype=float).reshape(len(rows), 3)
-    return pd.DataFrame(
-        {
-            "stage": np.arange(1, len(rows) + 1),
-            "phase": [r[0] for r in rows],
-            "target_sx": stress[:, 0],
-            "target_sy": stress[:, 1],
-            "target_sz": stress[:, 2],
-            "control": list(control),
-            "target_ez": np.asarray(target_ez, dtype=float),
-        },
-        columns=TARGET_COLUMNS,
-    )
+    return {
+        "stage": np.arange(1, len(rows) + 1),
+        "phase": np.array([r[0] for r in rows], dtype=object),
+        "target_sx": stress[:, 0],
+        "target_sy": stress[:, 1],
+        "target_sz": stress[:, 2],
+        "control": np.array(list(control), dtype=object),
+        "target_ez": np.asarray(target_ez, dtype=float),
+    }
 
 
 def boundary_centre(packing) -> np.ndarray:

@@ -67,13 +67,14 @@ class Packing:
         return ~self.boundary
 
 
-def contact_pairs(pos, radius, tol: float = 0.0):
-    """Pairs (i<j) with gap <= tol*(ri+rj), and their overlaps ri+rj-|xj-xi| (sorted pairs)."""
+def contact_pairs(pos, radius, tol: float = 0.0, tree=None):
+    """Pairs (i<j) with gap <= tol*(ri+rj), and their overlaps ri+rj-|xj-xi| (sorted pairs).
+    ``tree``: a cKDTree of ``pos`` the caller has built already."""
     pos = np.asarray(pos, float)
     radius = np.asarray(radius, float)
     if len(radius) < 2:
         return np.zeros((0, 2), dtype=int), np.zeros(0)
-    tree = cKDTree(pos)
+    tree = cKDTree(pos) if tree is None else tree
     pairs = tree.query_pairs(2.0 * radius.max() * (1.0 + tol), output_type="ndarray")
     if len(pairs) == 0:
         return np.zeros((0, 2), dtype=int), np.zeros(0)
@@ -159,7 +160,7 @@ def _cage_margins(pos, start, nbr, ids):
 
 
 def find_rattlers(
-    pos, radius, boundary, overlap_tol: float = 1e-9, min_margin: float = -1e-12
+    pos, radius, boundary, overlap_tol: float = 1e-9, min_margin: float = -1e-12, pairs=None
 ) -> np.ndarray:
     """Ids of internal spheres that their contacts cannot hold (rattlers), ascending.
 
@@ -171,11 +172,12 @@ def find_rattlers(
     plane) can still be held by friction, so they are not rattlers here; the random
     packing generator asks for a positive margin (strictly caged) instead. Contacts as in
     ``contact_pairs(pos, radius, overlap_tol)``; boundary spheres are never rattlers
-    (their motion is prescribed).
+    (their motion is prescribed). ``pairs``: those contacts, when the caller has them.
     """
     pos = np.asarray(pos, float).reshape(-1, 3)
     boundary = np.asarray(boundary, bool).ravel()
-    pairs, _ = contact_pairs(pos, radius, overlap_tol)
+    if pairs is None:
+        pairs, _ = contact_pairs(pos, radius, overlap_tol)
     start, nbr = neighbour_lists(pairs, len(pos))
     deg = np.diff(start)
     cand = np.flatnonzero(~boundary)
@@ -394,7 +396,7 @@ def validate(p: Packing, file=None, *, touch_tol: float = 1e-9) -> None:
         raise BadInput(
             "coincident centres", file=file, key=f"ids {i} and {j}", value=p.pos[i].tolist()
         )
-    pairs, overlap = contact_pairs(p.pos, p.radius, touch_tol)
+    pairs, overlap = contact_pairs(p.pos, p.radius, touch_tol, tree)
     if len(pairs):
         rel = overlap / np.minimum(p.radius[pairs[:, 0]], p.radius[pairs[:, 1]])
         k = int(np.argmax(rel))
@@ -418,7 +420,7 @@ def validate(p: Packing, file=None, *, touch_tol: float = 1e-9) -> None:
             key="role",
             value="boundary",
         ) from None
-    p.rattlers = find_rattlers(p.pos, p.radius, p.boundary, touch_tol)
+    p.rattlers = find_rattlers(p.pos, p.radius, p.boundary, touch_tol, pairs=pairs)
 
 
 def summary(p: Packing, touch_tol: float = 1e-9) -> dict:

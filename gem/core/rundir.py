@@ -16,7 +16,6 @@ garbage numbers).
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import shutil
@@ -177,15 +176,16 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
-def _finite_json(o):
-    if isinstance(o, float) and not math.isfinite(o):
-        raise ValueError("refusing to write a non-finite number into meta.json")
-    if isinstance(o, dict):
-        for v in o.values():
-            _finite_json(v)
-    if isinstance(o, (list, tuple)):
-        for v in o:
-            _finite_json(v)
+def meta_json_text(meta: dict) -> str:
+    """meta.json's text: sorted keys, indent 2, numpy scalars and arrays as JSON numbers
+    and lists; ValueError for a non-finite number (no NaN reaches an output file)."""
+    try:
+        text = json.dumps(meta, default=_json_default, allow_nan=False, indent=2, sort_keys=True)
+    except ValueError as exc:
+        if "Out of range float" not in str(exc):
+            raise
+        raise ValueError("refusing to write a non-finite number into meta.json") from None
+    return text + "\n"
 
 
 RUN_MARKERS = ("meta.json", "stages.csv")  # files every run directory has
@@ -242,13 +242,18 @@ def write_contacts(contacts, path) -> None:
     # float64 mantissas barely compress as they are; split into byte streams (exponent
     # bytes together) they do: random141's GEM contacts 12.3 MB instead of 18.2 MB
     # (csv.gz: 19.0 MB). Dictionaries only for the repetitive integer columns.
+    # into memory, then one write: the same bytes as pq.write_table(table, path), without
+    # the per-file cost of arrow's own file stream (random141's 20 coarse stages: 1.3 ms
+    # → 0.9 ms of a 55 ms run)
+    sink = pa.BufferOutputStream()
     pq.write_table(
         pa.table(cols),
-        path,
+        sink,
         compression="zstd",
         use_dictionary=list(INT_CONTACT_COLUMNS),
         use_byte_stream_split=floats,
     )
+    Path(path).write_bytes(memoryview(sink.getvalue()))
 
 
 def read_contacts(path) -> pd.DataFrame:
@@ -379,13 +384,12 @@ def write_run(out_dir, stages, contacts, meta: dict, files: dict | None = None) 
         meta = dict(meta, contacts_recorded=recording)
     _check_finite(stages, "stages")
     _check_finite(contacts, "contacts")
-    meta_json = json.loads(json.dumps(meta, default=_json_default))
-    _finite_json(meta_json)
+    meta_text = meta_json_text(meta)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:
         (tmp / "stages.csv").write_text(stages_csv_text(stages), encoding="utf-8")
         write_contacts(contacts, tmp / CONTACTS_FILE)
-        (tmp / "meta.json").write_text(json.dumps(meta_json, indent=2, sort_keys=True) + "\n")
+        (tmp / "meta.json").write_text(meta_text)
         for name, content in (files or {}).items():
             target = tmp / name
             target.parent.mkdir(parents=True, exist_ok=True)

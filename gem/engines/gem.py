@@ -16,7 +16,7 @@ from gem import __version__ as WORKBENCH_VERSION
 from gem.core import records
 from gem.engines import base_meta, now_iso
 from gem.core.errors import EngineError
-from gem.core.loadpath import boundary_centre, stage_targets
+from gem.core.loadpath import boundary_centre, stage_targets, target_columns
 from gem.core.measures import friction_coefficient, hull_volume, spring_energy
 from gem.core.packing import read_packing
 from gem.core.rundir import write_run
@@ -109,12 +109,12 @@ TARGET_STRESS = ("target_sx", "target_sy", "target_sz")
 
 def solver_targets(targets) -> list[StageTarget]:
     """Stage targets as records: a "mixed" stage prescribes ε_z (contracts: target_ez)."""
-    # column by column, as lists: pandas' selection of three columns took 0.5 ms
-    stress = np.column_stack([targets[k].to_numpy(float) for k in TARGET_STRESS])
-    n = len(targets)
-    control = targets["control"].tolist() if "control" in targets else ["stress"] * n
+    # ``targets``: loadpath.target_columns or its DataFrame (stage_targets), column by column
+    stress = np.column_stack([np.asarray(targets[k], float) for k in TARGET_STRESS])
+    n = len(stress)
+    control = list(targets["control"]) if "control" in targets else ["stress"] * n
     mixed = np.array(control) == "mixed"
-    ez = targets["target_ez"].to_numpy(float) if "target_ez" in targets else np.zeros(n)
+    ez = np.asarray(targets["target_ez"], float) if "target_ez" in targets else np.zeros(n)
     return [
         StageTarget(
             int(stage),
@@ -124,7 +124,7 @@ def solver_targets(targets) -> list[StageTarget]:
             np.array([0.0, 0.0, ez[i] if mixed[i] else 0.0]),
         )
         for i, (stage, phase) in enumerate(
-            zip(targets["stage"].tolist(), targets["phase"].tolist())
+            zip(np.asarray(targets["stage"]).tolist(), list(targets["phase"]))
         )
     ]
 
@@ -156,7 +156,7 @@ def stability_test(settings, ws) -> str:
 
 def end_of_path(scene, targets, last_ok: int) -> tuple[str, str]:
     load = scene.data["loading"]
-    n_shear = int((targets["phase"].to_numpy() == "shear").sum())
+    n_shear = int((np.asarray(targets["phase"]) == "shear").sum())
     if load["path"] != "isotropic" and n_shear == load["max_stages"]:
         return "max_stages", f"stage limit loading.max_stages = {load['max_stages']} reached"
     if load["path"] != "isotropic":
@@ -179,7 +179,8 @@ def simulate_tables(scene, *, progress: bool | None = None):
     # start-up and reading its input
     t0 = time.perf_counter()
     packing = read_packing(scene.packing_path, touch_tol=scene.data["gem"]["touch_tol"])
-    targets = stage_targets(scene)
+    targets = target_columns(scene)
+    n_targets = len(targets["stage"])
     c = scene.data["contact"]
     rows, tables = [], []
     previous: set = set()
@@ -188,7 +189,7 @@ def simulate_tables(scene, *, progress: bool | None = None):
     if show_progress(progress):
         from tqdm import tqdm
 
-        bar = tqdm(total=len(targets), desc=f"gem {scene.name}", unit="stage", leave=False)
+        bar = tqdm(total=n_targets, desc=f"gem {scene.name}", unit="stage", leave=False)
     total_iterations = 0
     model = solver_model(scene, packing)
     settings = solver_settings(scene)
@@ -288,9 +289,9 @@ def simulate_tables(scene, *, progress: bool | None = None):
         end_reason, end_detail = end_of_path(scene, targets, rows[-1]["stage"] if rows else 0)
     stages = stages_of(rows)
     if rows:  # mixed control: stages are matched by target_ez (as in the DEM runs)
-        at = np.searchsorted(targets["stage"].to_numpy(), stages["stage"])
-        stages["control"] = targets["control"].to_numpy()[at]
-        stages["target_ez"] = targets["target_ez"].to_numpy(float)[at]
+        at = np.searchsorted(targets["stage"], stages["stage"])
+        stages["control"] = targets["control"][at]
+        stages["target_ez"] = targets["target_ez"][at]
     contacts = (
         {k: np.concatenate([t[k] for t in tables]) for k in records.CONTACT_COLUMNS}
         if tables
@@ -307,7 +308,7 @@ def simulate_tables(scene, *, progress: bool | None = None):
         wall_s=time.perf_counter() - t0,
         total_iterations=total_iterations,
         last_converged_stage=int(rows[-1]["stage"]) if rows else 0,
-        n_targets=len(targets),
+        n_targets=n_targets,
         model={
             "rotational_dofs": models_rotations(scene),
             "rotational_dofs_note": "dropped when friction or kt is zero: "
@@ -337,6 +338,9 @@ def simulate_tables(scene, *, progress: bool | None = None):
             # of them, modified-Newton steps taken in the compiled loop (dense systems; its
             # time is in evaluate_s, its back-substitutions in "solves")
             "modified_steps": ws.timing.modified_steps,
+            # dense systems: Newton's loop compiled, its evaluations, assemblies and solves
+            # together (not in evaluate_s, assemble_s, solve_s)
+            "newton_loop_s": ws.timing.newton_loop_s,
             "stages": len(rows),
             "patterns_built": ws.patterns_built,
             # Newton steps solved by GMRES with the kept sparse factor, its iterations

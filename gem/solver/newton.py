@@ -177,6 +177,12 @@ def finished(problem, z, state, it, history, settings, give_up, first=None):
 
 
 def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonResult:
+    """Newton from z0. A problem may offer ``solve_compiled(z0, settings, linear)``: this loop
+    in compiled code, test for test (None when it cannot take the solve)."""
+    if hasattr(problem, "solve_compiled"):
+        done = problem.solve_compiled(z0, settings, linear)
+        if done is not None:
+            return done
     z = np.array(z0, float)
     state = problem.evaluate(z)
     first = None
@@ -304,7 +310,14 @@ def relax(
     step then multiplies the disturbance by 1 / (1 − DEPART_STEP) = 2; a larger δ would
     steer Newton back to the rest point, a smaller one crawl) until the residual has risen
     DEPART_RISE-fold and fallen back below half its peak; from there on, as above, with the
-    stall count starting there."""
+    stall count starting there.
+
+    A problem may offer ``relax_compiled(z0, settings, linear, depart)``: this loop in
+    compiled code, step for step (None when it cannot take the relaxation)."""
+    if hasattr(problem, "relax_compiled"):
+        done = problem.relax_compiled(z0, settings, linear, depart)
+        if done is not None:
+            return done
     z = np.array(z0, float)
     state = problem.evaluate(z)
     mass = None  # from the first Jacobian's diagonal

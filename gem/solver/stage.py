@@ -20,7 +20,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gem.solver import assembly, kinematics, line_search, modified_newton, newton, residual
+from gem.solver import assembly, dense_newton, kinematics, line_search, modified_newton, newton
+from gem.solver import residual
 from gem.solver.linear import LinearSolver
 from gem.solver.settings import Settings
 
@@ -101,6 +102,9 @@ class Timing:
     assemble_s: float = 0.0
     iterations: int = 0
     modified_steps: int = 0  # iterations taken by the compiled modified-Newton loop
+    # the compiled Newton loop of dense systems (gem.solver.dense_newton): its evaluations,
+    # assemblies, factorisations and solves together, not in the three above
+    newton_loop_s: float = 0.0
 
 
 class Workspace:
@@ -421,6 +425,169 @@ class StageProblem:
             return norms, None, z, state, failed
         new_state = self.evaluate(z_new) if failed else self._state(z_new, out)
         return norms, first, z_new, new_state, failed
+
+    def _dense_problem(self) -> tuple:
+        """The fixed arrays and numbers of gem.solver.dense_newton's loops."""
+        _, dw = weights(self.model, self.eq.strain, True)
+        law = self.model.law
+        return (
+            np.ascontiguousarray(dw),
+            self._target,
+            self.strain_control,
+            float(self.model.volume0),
+            float(self.model.p_scale),
+            bool(self.settings.small),
+            self.slid,
+            float(law.kn),
+            float(law.kt),
+            float(law.mu),
+            AT_LIMIT,
+            self.dofs.n_free,
+            float(self.r_min),
+            self.eq.strain,
+            float(self.settings.max_strain_increment),
+            self.pattern.cols,
+            self.pattern.coef,
+            bool(self.dofs.rotations),
+            self._trial_args(),
+        )
+
+    def _compiled(self, linear) -> bool:
+        """Whether gem.solver.dense_newton can take this problem's solves: the dense linear
+        solver and no sliding stiffness β (a Python-loop feature of sparse systems)."""
+        return dense_newton.ENABLED and linear.kind == "lapack-lu" and not self.sliding_stiffness
+
+    def _take_back(self, linear, counts, factor, key, t) -> None:
+        """The compiled loop's counts, its last factor and key, and its time."""
+        factorizations, regularised, solves = counts
+        linear.factorizations += factorizations
+        linear.regularised += regularised
+        linear.solves += solves
+        if factorizations:
+            lu, piv1, have = factor
+            linear.key = key
+            linear._factor = (lu.T, piv1 - 1, piv1) if have else None
+            linear.krylov_since_factor = 0
+            linear._pattern_of_factor = None
+        self.timing.newton_loop_s += time.perf_counter() - t
+
+    def _result(self, code, z, out, it, history, first, settings, stall_message):
+        """newton.NewtonResult of a compiled loop's end, worded as newton.solve / relax."""
+        state = self._state(z, out)
+        r = float(history[-1])
+        words = {
+            dense_newton.CONVERGED: "",
+            dense_newton.NON_FINITE: "non-finite residual",
+            dense_newton.STRAIN_JUMP: self.stop_reason(z, state),
+            dense_newton.SINGULAR: "singular stiffness",
+        }
+        reason = words[code] if code in words else stall_message(code, r)
+        converged = code == dense_newton.CONVERGED
+        if not converged and settings.deadline is not None and time.monotonic() > settings.deadline:
+            reason = "wall-clock limit"  # checked once the loop is back (a solve is short)
+        return newton.NewtonResult(converged, z, state, it, r, reason, first, history.tolist())
+
+    def solve_compiled(self, z0, settings, linear) -> newton.NewtonResult | None:
+        """newton.solve from z0 in one compiled call (gem.solver.dense_newton); None when it
+        cannot take the solve (:meth:`_compiled`). The kept factor, its key and the counters
+        are handed over and taken back, so modified Newton goes on across calls as in the
+        Python loop."""
+        if not self._compiled(linear):
+            return None
+        t = time.perf_counter()
+        z = np.array(z0, np.float64)
+        out = residual.trial_state(z, *self._trial_args())
+        prefix, suffix = b"%d:" % self.pattern.serial, self.strain_control.tobytes()
+        m = len(self.pairs)
+        key = linear.key
+        key_valid = (
+            settings.reuse_factor
+            and isinstance(key, bytes)
+            and len(key) == len(prefix) + m + len(suffix)
+            and key.startswith(prefix)
+            and key.endswith(suffix)
+        )
+        kept_status = np.zeros(m, np.int8)
+        if key_valid:
+            kept_status = np.frombuffer(key, np.int8, m, len(prefix)).copy()
+        factor = linear.dense_factor()
+        lu = np.ascontiguousarray(factor[0].T) if factor else np.zeros((0, 0))
+        piv1 = factor[1] if factor else np.zeros(0, np.int32)
+        (code, z, out, it, history, first, lu, piv1, status, have, valid, *counts) = (
+            dense_newton.solve(
+                z,
+                out,
+                lu,
+                piv1,
+                kept_status,
+                factor is not None,
+                bool(key_valid),
+                float(settings.tolerance),
+                int(settings.max_iterations),
+                int(settings.stall_iterations),
+                float(settings.contraction),
+                int(settings.line_search_halvings),
+                int(settings.fallback_halvings),
+                bool(settings.reuse_factor),
+                self._dense_problem(),
+            )
+        )
+        modified = counts.pop()
+        self.timing.modified_steps += modified
+        new_key = prefix + status.tobytes() + suffix if valid else None
+        self._take_back(linear, counts, (lu, piv1, have), new_key, t)
+
+        def stall_message(code, r):
+            if code == dense_newton.MAX_ITERATIONS:
+                return f"no convergence in {settings.max_iterations} iterations (residual {r:.2e})"
+            return (
+                f"no progress in {settings.stall_iterations} iterations (residual {r:.2e}, "
+                f"best {history.min():.2e})"
+            )
+
+        first = first if len(first) else None
+        return self._result(code, z, out, it, history, first, settings, stall_message)
+
+    def relax_compiled(self, z0, settings, linear, depart) -> newton.NewtonResult | None:
+        """newton.relax from z0 in one compiled call (gem.solver.dense_newton); None when it
+        cannot take the relaxation (:meth:`_compiled`). The pseudo-mass comes from the
+        first Jacobian as in newton.relax (its median is numpy's)."""
+        if not self._compiled(linear):
+            return None
+        t = time.perf_counter()
+        z = np.array(z0, np.float64)
+        out = residual.trial_state(z, *self._trial_args())
+        mass = np.asarray(self.damping(self.jacobian(z, self._state(z, out)).diagonal()), float)
+        delta = 1.0 if depart is None else newton.DEPART_STEP / depart
+        lo, hi = newton.RELAX_STEP_RANGE
+        (code, z, out, it, history, since, lu, piv1, have, *counts) = dense_newton.relax(
+            z,
+            out,
+            mass,
+            float(delta),
+            depart is not None,
+            newton.DEPART_RISE,
+            float(settings.tolerance),
+            int(settings.relax_iterations),
+            int(settings.relax_stall),
+            float(lo),
+            float(hi),
+            newton.RELAX_STEP_MAX,
+            self._dense_problem(),
+        )
+        self._take_back(linear, counts, (lu, piv1, have), None, t)
+
+        def stall_message(code, r):
+            if code == dense_newton.MAX_ITERATIONS:
+                n = settings.relax_iterations
+                return f"no rest in {n} pseudo-time steps (residual {r:.2e})"
+            best_at = since + int(np.argmin(history[since:]))
+            return (
+                f"no rest: the residual has not fallen below {history[best_at]:.2e} in "
+                f"{settings.relax_stall} pseudo-time steps (residual {r:.2e})"
+            )
+
+        return self._result(code, z, out, it, history, None, settings, stall_message)
 
     def jacobian(self, z, state: StageState):
         """d[R; G]/dz: −TᵀKT on the free rows; TᵀKT − target·dW/dε on the stress rows."""

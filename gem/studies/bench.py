@@ -30,7 +30,8 @@ Path per case: isotropic consolidation to p0 in ``iso`` stages, then ``shear`` t
 stages (the scene's Δσz); time per stage and iterations per stage are over the shear
 stages (the first stages from the touching state are consolidation work, reported apart).
 GEM: time per Newton iteration split into evaluate / assembly / solve from
-``meta["timing"]`` (written by the GEM engine), and the floor measured in the same
+``meta["timing"]`` (written by the GEM engine; dense systems run Newton's loop compiled,
+all three together, reported as "compiled loop"), and the floor measured in the same
 subprocess by :func:`gem.engines.gem.measure_floor` (assembly + one factorisation and
 solve of the first shear stage's reduced Jacobian with the library GEM chose).
 YADE / LIGGGHTS (random family up to 10⁴): steps per shear stage × time per step, from
@@ -115,6 +116,7 @@ class Result:
     evaluate_per_iteration_s: float = math.nan
     assemble_per_iteration_s: float = math.nan
     solve_per_iteration_s: float = math.nan
+    loop_per_iteration_s: float = math.nan  # the compiled Newton loop (dense systems)
     factorizations: float = math.nan
     linear_solver: str = ""
     floor_s: float = math.nan
@@ -285,6 +287,7 @@ def run_child(case: Case, engine: str, workdir: Path) -> Result:
             res.evaluate_per_iteration_s = timing["evaluate_s"] / n_it
             res.assemble_per_iteration_s = timing["assemble_s"] / n_it
             res.solve_per_iteration_s = timing["solve_s"] / n_it
+            res.loop_per_iteration_s = timing.get("newton_loop_s", 0.0) / n_it
             res.factorizations = float(timing.get("factorizations", math.nan))
         else:
             res.detail = "timing split: not available (meta.timing missing)"
@@ -455,15 +458,16 @@ def write_report(results: list[Result], out: Path, meta: dict) -> None:
         "",
         "s/stage (mean, median), it/stage, s/it: over the shear stages (the first of them "
         "redistributes the slips of the consolidation: the median is the steady stage); "
-        "evaluate / assembly / solve: s per iteration over the whole run (meta.timing); "
+        "evaluate / assembly / solve: s per iteration over the whole run (meta.timing), and "
+        "compiled loop: the three together where Newton's loop runs compiled (dense systems); "
         "consolidation: wall time to p0. Cases up to 10⁴ spheres run several times (the "
         "first before the DEM engines, the others after them): the row is the run with the "
         "median s/stage, and *runs* gives every run's s/stage.",
         "",
         "| case | N | status | stages (shear) | consolidation s | s/stage | median s/stage | "
-        "runs (s/stage) | it/stage | s/it | evaluate | assembly | solve | floor (s) | "
-        "GEM:floor per it | peak RSS MB | solver |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "runs (s/stage) | it/stage | s/it | evaluate | assembly | solve | compiled loop | "
+        "floor (s) | GEM:floor per it | peak RSS MB | solver |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         if r.engine != "gem":
@@ -476,7 +480,8 @@ def write_report(results: list[Result], out: Path, meta: dict) -> None:
             f"{', '.join(_fmt(v) for v in r.extra.get('s_per_stage_runs', [])) or '–'} | "
             f"{_fmt(r.iterations_per_stage)} | {_fmt(r.time_per_iteration_s)} | "
             f"{_fmt(r.evaluate_per_iteration_s)} | {_fmt(r.assemble_per_iteration_s)} | "
-            f"{_fmt(r.solve_per_iteration_s)} | {_fmt(r.floor_s)} | {_fmt(ratio)} | "
+            f"{_fmt(r.solve_per_iteration_s)} | {_fmt(r.loop_per_iteration_s)} | "
+            f"{_fmt(r.floor_s)} | {_fmt(ratio)} | "
             f"{_fmt(r.peak_rss_mb, '.0f')} | {r.linear_solver or '–'} |"
         )
     floors = [f"- {r.label}: {r.floor_detail}" for r in results if r.floor_detail]
