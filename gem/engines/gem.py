@@ -336,7 +336,7 @@ def simulate_tables(scene, *, progress: bool | None = None):
             "solves": ws.linear.solves,
             "iterations": ws.timing.iterations,
             # of them, modified-Newton steps taken in the compiled loop (dense systems; its
-            # time is in evaluate_s, its back-substitutions in "solves")
+            # time is in newton_loop_s, its back-substitutions in "solves")
             "modified_steps": ws.timing.modified_steps,
             # dense systems: Newton's loop compiled, its evaluations, assemblies and solves
             # together (not in evaluate_s, assemble_s, solve_s)

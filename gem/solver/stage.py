@@ -282,6 +282,7 @@ class StageProblem:
             beta = 0.0 if ws.linear.dense else SLIDING_STIFFNESS
         self.sliding_stiffness, self._beta, self._last_status = float(beta), 0.0, None
         self._args = None  # the compiled residual's fixed arguments (_trial_args)
+        self._dense = None  # and those of the compiled Newton loop (_dense_problem)
 
     def start(self) -> np.ndarray:
         """z at the last equilibrium (with a prescribed strain already at its target)."""
@@ -427,10 +428,12 @@ class StageProblem:
         return norms, first, z_new, new_state, failed
 
     def _dense_problem(self) -> tuple:
-        """The fixed arrays and numbers of gem.solver.dense_newton's loops."""
+        """The fixed arrays and numbers of gem.solver.dense_newton's loops (made once)."""
+        if self._dense is not None:
+            return self._dense
         _, dw = weights(self.model, self.eq.strain, True)
         law = self.model.law
-        return (
+        self._dense = (
             np.ascontiguousarray(dw),
             self._target,
             self.strain_control,
@@ -451,6 +454,7 @@ class StageProblem:
             bool(self.dofs.rotations),
             self._trial_args(),
         )
+        return self._dense
 
     def _compiled(self, linear) -> bool:
         """Whether gem.solver.dense_newton can take this problem's solves: the dense linear
