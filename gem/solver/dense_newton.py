@@ -1,5 +1,6 @@
-"""Newton's loop for a dense stage system, compiled (the stage problem's ``solve_compiled``;
-gem.solver.newton.solve hands a solve to it when the problem offers one).
+"""Newton's loop and the relaxation for a dense stage system, compiled (the stage problem's
+``solve_compiled`` and ``relax_compiled``: gem.solver.newton.solve and relax hand their
+work to them when the problem offers them).
 
 On small systems a Newton iteration is a few microseconds of arithmetic in about 250 µs
 of Python: fcc14 (39 unknowns) evaluates its residual in 3 µs and factorises its Jacobian
@@ -9,8 +10,9 @@ peak, where every failing sub-step iterates until the stall window gives up, tha
 three quarters of a coarse fcc14 run. Here the whole loop runs in compiled code and
 returns once, with the end it reached.
 
-It is :func:`gem.solver.newton.solve` for the dense linear solver, test for test and
-rounded the same way: the residual and line search are the compiled ones Python calls
+:func:`solve` is :func:`gem.solver.newton.solve` for the dense linear solver, and
+:func:`relax` is :func:`gem.solver.newton.relax`, test for test and rounded the same way:
+the residual and line search are the compiled ones Python calls
 (:func:`gem.solver.residual.trial_state`, :func:`gem.solver.line_search.halvings`), the
 modified-Newton run is :func:`gem.solver.modified_newton.steps`, the Jacobian is
 assembled by :func:`gem.solver.assembly._assemble` from the tangents of

@@ -26,6 +26,10 @@ def measure_floor_arrays(model: Model, settings: Settings, frozen, target) -> di
     eq = initial_equilibrium(model, settings)
     prob = StageProblem(model, settings, ws, eq, eq.pairs, np.asarray(target, float))
     state = prob.evaluate(prob.start())
+    # once untimed: the first call loads the compiled assembly from numba's cache (7 ms on
+    # random141, 20 times the assembly), which a run whose Newton loop is compiled (dense
+    # systems) has not called by itself
+    prob.jacobian(None, state)
     t = time.perf_counter()
     J = prob.jacobian(None, state)
     assemble_s = time.perf_counter() - t
