@@ -32,7 +32,14 @@ from numba.core.extending import get_cython_function_address
 
 from gem.solver.assembly import _assemble
 from gem.solver.line_search import halvings
-from gem.solver.modified_newton import STOPPED, _newton_sliding, back_substitute, steps
+from gem.solver.modified_newton import (
+    STOPPED,
+    _newton_sliding,
+    back_step,
+    limit_step,
+    steps,
+    strain_jump,
+)
 from gem.solver.residual import trial_state
 
 llvmlite.binding.add_symbol(
@@ -116,19 +123,6 @@ def factorise_regularised(J):
 
 
 @njit(cache=True)
-def back_step(lu, piv1, residual):
-    """The step −J⁻¹ residual with the factor of :func:`factorise` (LinearSolver._back), and
-    whether it is finite (LAPACK's info 0 and every entry finite)."""
-    dz, info = back_substitute(lu.T, piv1, -residual)
-    finite = info == 0
-    if finite:
-        for k in range(dz.shape[0]):
-            if not np.isfinite(dz[k]):
-                return dz, False
-    return dz, finite
-
-
-@njit(cache=True)
 def strain_block(z, weights_dw, target, strain_control, volume0, p_scale, small, n_free):
     """StageProblem._matrix's strain–strain block (row-major 9): −target·dW/dε, and for a
     strain-controlled axis its row zeroed and volume0·p_scale on its diagonal. dW/dε as
@@ -170,31 +164,6 @@ def stalled(history, count, window):
         if history[i] < before:
             before = history[i]
     return recent >= 0.9 * before
-
-
-@njit(cache=True)
-def limit_step(dz, n_free, r_min):
-    """StageProblem.limit_step."""
-    step = 0.0
-    for k in range(n_free):
-        a = abs(dz[k])
-        if a > step:
-            step = a
-    if step > 0.25 * r_min:
-        return dz * (0.25 * r_min / step)
-    return dz
-
-
-@njit(cache=True)
-def strain_jump(z, n_free, eq_strain, strain_limit):
-    """StageProblem.stop_reason: the strain more than ``strain_limit`` from the last
-    equilibrium's."""
-    jump = 0.0
-    for k in range(3):
-        d = abs(z[n_free + k] - eq_strain[k])
-        if d > jump:
-            jump = d
-    return jump > strain_limit
 
 
 @njit(cache=True)
@@ -381,7 +350,7 @@ def solve(
             elif have_factor:
                 # beyond the stall window: one back-substitution step (newton's solve_again)
                 solves += 1
-                dz, finite = back_step(lu, piv1, out[15])
+                dz, finite = back_step(lu.T, piv1, out[15])
                 if finite:
                     dz = limit_step(dz, n_free, r_min)
                     zt = z + dz
@@ -403,7 +372,7 @@ def solve(
             code = SINGULAR
             break
         solves += 1
-        dz, finite = back_step(lu, piv1, out[15])
+        dz, finite = back_step(lu.T, piv1, out[15])
         if not finite:
             code = SINGULAR
             break
@@ -530,7 +499,7 @@ def relax(
             code = SINGULAR
             break
         solves += 1
-        dz, finite = back_step(lu, piv1, out[15])
+        dz, finite = back_step(lu.T, piv1, out[15])
         if not finite:
             code = SINGULAR
             break

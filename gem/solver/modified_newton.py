@@ -61,6 +61,44 @@ def back_substitute(lu, piv1, b):
 
 
 @njit(cache=True)
+def back_step(lu, piv1, residual):
+    """The step −J⁻¹ residual with a dgetrf factor (``lu`` Fortran-ordered; LinearSolver's
+    solve and solve_again), and whether it is finite (LAPACK's info 0, every entry finite)."""
+    dz, info = back_substitute(lu, piv1, -residual)
+    finite = info == 0
+    if finite:
+        for k in range(dz.shape[0]):
+            if not np.isfinite(dz[k]):
+                return dz, False
+    return dz, finite
+
+
+@njit(cache=True)
+def limit_step(dz, n_free, r_min):
+    """StageProblem.limit_step."""
+    step = 0.0
+    for k in range(n_free):
+        a = abs(dz[k])
+        if a > step:
+            step = a
+    if step > 0.25 * r_min:
+        return dz * (0.25 * r_min / step)
+    return dz
+
+
+@njit(cache=True)
+def strain_jump(z, n_free, eq_strain, strain_limit):
+    """StageProblem.stop_reason: the strain more than ``strain_limit`` from the last
+    equilibrium's."""
+    jump = 0.0
+    for k in range(3):
+        d = abs(z[n_free + k] - eq_strain[k])
+        if d > jump:
+            jump = d
+    return jump > strain_limit
+
+
+@njit(cache=True)
 def _newton_sliding(sliding, active, fn, ft_trial, slid, slid_any, mu, at_limit):
     """StageProblem.newton_sliding: sliding, or continuing to slide at the Coulomb limit."""
     out = sliding.copy()
@@ -116,14 +154,8 @@ def steps(
     res = residual
     slid_any = slid.any()
     while True:
-        dz, info = back_substitute(lu, piv1, -res)
+        dz, finite = back_step(lu, piv1, res)
         solves += 1
-        finite = info == 0
-        if finite:
-            for k in range(dz.shape[0]):
-                if not np.isfinite(dz[k]):
-                    finite = False
-                    break
         if not finite:
             return (
                 NO_STEP,
@@ -134,14 +166,7 @@ def steps(
                 solves,
                 trial_state(z, *trial_args),
             )
-        # StageProblem.limit_step
-        step = 0.0
-        for k in range(n_free):
-            a = abs(dz[k])
-            if a > step:
-                step = a
-        if step > 0.25 * r_min:
-            dz = dz * (0.25 * r_min / step)
+        dz = limit_step(dz, n_free, r_min)
         zt = z + dz
         out = trial_state(zt, *trial_args)
         if not out[16] <= contraction * r:
@@ -154,12 +179,11 @@ def steps(
         # Newton's own tests of the new state: hand back when one of them might apply
         if not np.isfinite(r) or r <= tolerance:
             break
-        jump = 0.0
-        for k in range(3):
-            d = abs(z[n_free + k] - eq_strain[k])
-            if d > jump:
-                jump = d
-        if jump > strain_limit or accepted >= iterations_left or accepted >= steps_left:
+        if (
+            strain_jump(z, n_free, eq_strain, strain_limit)
+            or accepted >= iterations_left
+            or accepted >= steps_left
+        ):
             break
         sliding = _newton_sliding(out[9], out[5], out[6], out[8], slid, slid_any, mu, at_limit)
         same = True
