@@ -321,6 +321,15 @@ class LinearSolver:
         finally:
             self.solve_s += time.perf_counter() - t
 
+    def keep_dense_factor(self, lu, piv1, key) -> None:
+        """Keep a dense dgetrf factor made by compiled code (gem.solver.dense_newton) as if
+        :meth:`solve` had made it, for ``key``: ``lu`` Fortran-ordered with its 1-based
+        int32 pivots, or None when that factorisation failed."""
+        self.key = key
+        self._factor = (lu, piv1 - 1, piv1) if lu is not None else None
+        self.krylov_since_factor = 0
+        self._pattern_of_factor = None
+
     def dense_factor(self):
         """The kept dense LU as (lu Fortran-ordered, 1-based int32 pivots) for compiled
         back-substitutions (gem.solver.modified_newton), or None (no kept factor, or not a

@@ -469,10 +469,7 @@ class StageProblem:
         linear.solves += solves
         if factorizations:
             lu, piv1, have = factor
-            linear.key = key
-            linear._factor = (lu.T, piv1 - 1, piv1) if have else None
-            linear.krylov_since_factor = 0
-            linear._pattern_of_factor = None
+            linear.keep_dense_factor(lu.T if have else None, piv1, key)
         self.timing.newton_loop_s += time.perf_counter() - t
 
     def _result(self, code, z, out, it, history, first, settings, stall_message):
@@ -501,19 +498,10 @@ class StageProblem:
         t = time.perf_counter()
         z = np.array(z0, np.float64)
         out = residual.trial_state(z, *self._trial_args())
-        prefix, suffix = b"%d:" % self.pattern.serial, self.strain_control.tobytes()
-        m = len(self.pairs)
-        key = linear.key
-        key_valid = (
-            settings.reuse_factor
-            and isinstance(key, bytes)
-            and len(key) == len(prefix) + m + len(suffix)
-            and key.startswith(prefix)
-            and key.endswith(suffix)
-        )
-        kept_status = np.zeros(m, np.int8)
-        if key_valid:
-            kept_status = np.frombuffer(key, np.int8, m, len(prefix)).copy()
+        kept_status = self._key_status(linear.key) if settings.reuse_factor else None
+        key_valid = kept_status is not None
+        if not key_valid:
+            kept_status = np.zeros(len(self.pairs), np.int8)
         factor = linear.dense_factor()
         lu = np.ascontiguousarray(factor[0].T) if factor else np.zeros((0, 0))
         piv1 = factor[1] if factor else np.zeros(0, np.int32)
@@ -538,8 +526,7 @@ class StageProblem:
         )
         modified = counts.pop()
         self.timing.modified_steps += modified
-        new_key = prefix + status.tobytes() + suffix if valid else None
-        self._take_back(linear, counts, (lu, piv1, have), new_key, t)
+        self._take_back(linear, counts, (lu, piv1, have), self._key(status) if valid else None, t)
 
         def stall_message(code, r):
             if code == dense_newton.MAX_ITERATIONS:
@@ -708,7 +695,25 @@ class StageProblem:
         status = state.contacts.active.astype(np.int8) + 2 * self.newton_sliding(state).astype(
             np.int8
         )
+        return self._key(status)
+
+    def _key(self, status: np.ndarray) -> bytes:
+        """The tangent key of the (int8) contact statuses ``status``."""
         return b"%d:" % self.pattern.serial + status.tobytes() + self.strain_control.tobytes()
+
+    def _key_status(self, key) -> np.ndarray | None:
+        """The contact statuses of ``key`` if it is a tangent key of this problem (same
+        pattern and strain control), else None."""
+        prefix, suffix = b"%d:" % self.pattern.serial, self.strain_control.tobytes()
+        m = len(self.pairs)
+        if not (
+            isinstance(key, bytes)
+            and len(key) == len(prefix) + m + len(suffix)
+            and key.startswith(prefix)
+            and key.endswith(suffix)
+        ):
+            return None
+        return np.frombuffer(key, np.int8, m, len(prefix)).copy()
 
     def damping(self, diagonal: np.ndarray) -> np.ndarray:
         """The pseudo-mass of a relaxation (newton.relax), from the Jacobian's ``diagonal``
