@@ -150,7 +150,7 @@ def contact_table(
 
 
 def contact_columns(
-    stage: int,
+    stage,
     id1,
     id2,
     force,
@@ -160,7 +160,8 @@ def contact_columns(
     friction_deg: float,
     eps: float = measures.SLIP_EPS,
 ) -> dict:
-    """:func:`contact_table` as a dict of arrays (to collect stages and build one frame)."""
+    """:func:`contact_table` as a dict of arrays (to collect stages and build one frame);
+    ``stage`` one number, or one per contact (the stages of a whole path at once)."""
     f = np.asarray(force, float).reshape(-1, 3)
     n = np.asarray(normal, float).reshape(-1, 3)
     l = np.asarray(branch, float).reshape(-1, 3)

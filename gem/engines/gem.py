@@ -8,12 +8,13 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
 
 from gem import __version__ as WORKBENCH_VERSION
-from gem.core import records
+from gem.core import measures, records
 from gem.engines import base_meta, now_iso
 from gem.core.errors import EngineError
 from gem.core.loadpath import boundary_centre, stage_targets, target_columns
@@ -182,8 +183,7 @@ def simulate_tables(scene, *, progress: bool | None = None):
     targets = target_columns(scene)
     n_targets = len(targets["stage"])
     c = scene.data["contact"]
-    rows, tables = [], []
-    previous: set = set()
+    rows, raws = [], []
     end_reason, end_detail, end_info = None, "", {}
     bar = None
     if show_progress(progress):
@@ -214,7 +214,8 @@ def simulate_tables(scene, *, progress: bool | None = None):
                     f" reached at stage {out.stage}"
                 )
             end_reason, end_info = out.end or ("no_equilibrium", {})
-            ratio = float(stages_of(rows[-1:])["stress_ratio"][0]) if rows else 0.0
+            last = contact_records(raws[-1:], rows[-1:], c)[1]  # its stress ratio only
+            ratio = float(stages_of(rows[-1:], last)["stress_ratio"][0]) if rows else 0.0
             tangent = end_info.get("tangent_ratio"), end_info.get("tangent_ratio_next")
             end_detail = (
                 f"stage {out.stage} ({out.phase}) has no equilibrium after {out.substeps} "
@@ -232,71 +233,61 @@ def simulate_tables(scene, *, progress: bool | None = None):
         eq = out.equilibrium
         st = eq.contacts
         keep = st.fn > 0
-        table = records.contact_columns(
-            out.stage,
-            eq.pairs[keep, 0],
-            eq.pairs[keep, 1],
-            st.force[keep],
-            st.normal[keep],
-            st.branch[keep],
-            st.overlap[keep],
-            c["friction_deg"],
-        )
         volume = (
             model.volume0 if settings.small else model.volume0 * float(np.prod(1.0 - eq.strain))
         )
-        now = records.sliding_keys(table)
         detached_now = [int(i) for i in out.detached]
         if not detached_spans or detached_spans[-1]["spheres"] != detached_now:
             detached_spans.append(
                 {"from_stage": out.stage, "to_stage": out.stage, "spheres": detached_now}
             )
         detached_spans[-1]["to_stage"] = out.stage
-        # the stage's raw record: its stages.csv row is computed with all the others
-        row = dict(
-            stage=out.stage,
-            phase=out.phase,
-            targets=out.target,
-            sigma=records.stage_stress(table, volume),
-            strain=eq.strain.copy(),
-            volume=volume,
-            n_contacts=int((table["fn"] > 0).sum()),  # as records.stage_row counts them
-            n_sliding=len(now),
-            n_slip_onsets=len(now - previous),
-            effort=out.iterations,
-            residual=out.residual,
-            wall_s=time.perf_counter() - t0,
-            n_detached=len(detached_now),
-            substeps=out.substeps,
-            coarse_substeps=out.coarse,
-            jump_ratio=out.jump_ratio,
-            work=eq.work,
-            stored_energy=spring_energy(
-                st.fn[keep], np.linalg.norm(st.ft[keep], axis=1), c["kn"], c["kt"]
-            ),
-            dissipation=eq.dissipation,
-            relaxed=int(out.relaxed),
-            departed=out.departed,
+        # the stage's loaded contacts, as the solver left them: their table, stress, counts
+        # and stored energy are derived once for the whole path (contact_records)
+        raws.append(
+            StageContacts(
+                eq.pairs[keep],
+                st.force[keep],
+                st.normal[keep],
+                st.branch[keep],
+                st.overlap[keep],
+                st.fn[keep],
+                st.ft[keep],
+            )  # fmt: skip
         )
-        previous = now
-        rows.append(row)
-        tables.append(table)
+        # the stage's raw record: its stages.csv row is computed with all the others
+        rows.append(
+            dict(
+                stage=out.stage,
+                phase=out.phase,
+                targets=out.target,
+                strain=eq.strain.copy(),
+                volume=volume,
+                effort=out.iterations,
+                residual=out.residual,
+                wall_s=time.perf_counter() - t0,
+                n_detached=len(detached_now),
+                substeps=out.substeps,
+                coarse_substeps=out.coarse,
+                jump_ratio=out.jump_ratio,
+                work=eq.work,
+                dissipation=eq.dissipation,
+                relaxed=int(out.relaxed),
+                departed=out.departed,
+            )
+        )
         if bar is not None:
             bar.update(1)
     if bar is not None:
         bar.close()
     if end_reason is None:
         end_reason, end_detail = end_of_path(scene, targets, rows[-1]["stage"] if rows else 0)
-    stages = stages_of(rows)
+    contacts, per_stage = contact_records(raws, rows, c)
+    stages = stages_of(rows, per_stage)
     if rows:  # mixed control: stages are matched by target_ez (as in the DEM runs)
         at = np.searchsorted(targets["stage"], stages["stage"])
         stages["control"] = targets["control"][at]
         stages["target_ez"] = targets["target_ez"][at]
-    contacts = (
-        {k: np.concatenate([t[k] for t in tables]) for k in records.CONTACT_COLUMNS}
-        if tables
-        else {}
-    )
     settings_meta = dict(scene.data["gem"], linear_solver=ws.linear.kind)
     meta = base_meta(scene, NAME, version(), settings_meta)
     meta.update(
@@ -357,6 +348,62 @@ def simulate_tables(scene, *, progress: bool | None = None):
     return stages, contacts, meta
 
 
+class StageContacts(NamedTuple):
+    """A recorded stage's load-carrying contacts (fn > 0) as the solver left them."""
+
+    pairs: np.ndarray  # (c, 2) sphere ids
+    force: np.ndarray  # (c, 3) by the first sphere on the second
+    normal: np.ndarray  # (c, 3)
+    branch: np.ndarray  # (c, 3)
+    overlap: np.ndarray  # (c,)
+    fn: np.ndarray  # (c,)
+    ft: np.ndarray  # (c, 3) the tangential force
+
+
+def contact_records(raws: list[StageContacts], rows: list[dict], contact: dict):
+    """The contacts table of the stages (records.contact_columns, once over the path) and
+    each stage's Love–Weber stress (measures.love_weber_stress of its rows), counts of
+    loaded, sliding and newly sliding contacts (records.sliding_keys of its rows against
+    the stage before) and the energy its springs store. Per stage the arithmetic is that of
+    the stage's own arrays, so every number is the one a stage-by-stage record gives.
+    Returns (contacts columns, {name: per-stage values})."""
+    if not raws:
+        return {}, {}
+    lengths = [len(r.fn) for r in raws]
+    cat = lambda field: np.concatenate([getattr(r, field) for r in raws])  # noqa: E731
+    pairs, force, branch = cat("pairs"), cat("force"), cat("branch")
+    table = records.contact_columns(
+        np.repeat([r["stage"] for r in rows], lengths),
+        pairs[:, 0],
+        pairs[:, 1],
+        force,
+        cat("normal"),
+        branch,
+        cat("overlap"),
+        contact["friction_deg"],
+    )
+    ft_norm = np.linalg.norm(cat("ft"), axis=1)
+    fn_solver = cat("fn")
+    loaded = table["fn"] > 0
+    ends = np.cumsum(lengths)
+    per_stage = {k: [] for k in ("sigma", "n_contacts", "n_sliding", "n_slip_onsets")}
+    per_stage["stored_energy"] = []
+    previous: set = set()
+    for a, b, row in zip(ends - lengths, ends, rows):
+        now = records.sliding_keys({k: table[k][a:b] for k in ("sliding", "id1", "id2")})
+        per_stage["sigma"].append(
+            measures.love_weber_stress(force[a:b], branch[a:b], row["volume"])
+        )
+        per_stage["n_contacts"].append(int(loaded[a:b].sum()))  # as records.stage_row counts
+        per_stage["n_sliding"].append(len(now))
+        per_stage["n_slip_onsets"].append(len(now - previous))
+        per_stage["stored_energy"].append(
+            spring_energy(fn_solver[a:b], ft_norm[a:b], contact["kn"], contact["kt"])
+        )
+        previous = now
+    return table, per_stage
+
+
 EXTRA_COLUMNS = (
     "n_detached",
     "substeps",
@@ -369,19 +416,22 @@ EXTRA_COLUMNS = (
 )
 
 
-def stages_of(rows: list[dict]) -> dict:
-    """stages.csv's columns of the stages' raw records (:func:`simulate`), the invariants
-    evaluated once over the path (records.stage_columns), then GEM's own columns."""
+def stages_of(rows: list[dict], per_stage: dict) -> dict:
+    """stages.csv's columns of the stages' raw records and what :func:`contact_records`
+    derived of their contacts (:func:`simulate`), the invariants evaluated once over the
+    path (records.stage_columns), then GEM's own columns."""
     if not rows:
         return {}
-    names = ("stage", "phase", "targets", "sigma", "strain", "volume", "n_contacts")
-    names += ("n_sliding", "n_slip_onsets", "effort", "residual", "wall_s")
+    names = ("stage", "phase", "targets", "strain", "volume", "effort", "residual", "wall_s")
     cols = records.stage_columns(
         **{k: [r[k] for r in rows] for k in names},
+        **{k: per_stage[k] for k in ("sigma", "n_contacts", "n_sliding", "n_slip_onsets")},
         converged=True,
         effort_name="iterations",
     )
-    cols.update({k: np.array([r[k] for r in rows]) for k in EXTRA_COLUMNS})
+    extra = {k: [r[k] for r in rows] for k in EXTRA_COLUMNS if k != "stored_energy"}
+    extra["stored_energy"] = per_stage["stored_energy"]
+    cols.update({k: np.array(extra[k]) for k in EXTRA_COLUMNS})
     return cols
 
 
