@@ -31,6 +31,7 @@ __all__ = [
     "Run",
     "load_scene",
     "run",
+    "run_to",
     "read_run",
     "compare_runs",
     "stage_targets",
@@ -86,9 +87,7 @@ def run(
 
     sc = _scene(scene, overrides)
     if out_dir is not None:
-        out = check_out_dir(out_dir, overwrite)
-        with sc.materialised() as file_scene:
-            path = engines.run(file_scene, engine, out, progress=progress)
+        path = run_to(sc, engine, out_dir, progress=progress, overwrite=overwrite)
         return _with_packing(read_run(path), sc)
     work = Path(tempfile.mkdtemp(prefix=f"gem-{sc.name}-{engine}-"))
     try:
@@ -99,6 +98,25 @@ def run(
         return _with_packing(r, sc)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+
+
+def run_to(
+    scene,
+    engine: str = "gem",
+    out_dir="run",
+    overrides=(),
+    progress: bool | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """:func:`run` with ``out_dir``, returning the run directory's path without reading the
+    run back (``gemwb run``: reading it as DataFrames imports pandas, which a GEM run does
+    not otherwise need)."""
+    from gem import engines
+
+    sc = _scene(scene, overrides)
+    out = check_out_dir(out_dir, overwrite)
+    with sc.materialised() as file_scene:
+        return engines.run(file_scene, engine, out, progress=progress)
 
 
 def _with_packing(r: Run, scene: Scene) -> Run:

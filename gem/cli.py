@@ -103,16 +103,16 @@ def cmd_check(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from gem.api import run
+    from gem.api import run_to
+    from gem.core.rundir import stage_counts
 
     scene = _scene(args)
     out = Path(args.output) if args.output else Path("runs") / f"{scene.name}-{args.engine}"
-    r = run(scene, args.engine, out, overwrite=args.overwrite)
-    path = r.path
-    st, m = r.stages, r.meta
-    slips = int(st["n_slip_onsets"].sum()) if len(st) else 0
+    path = run_to(scene, args.engine, out, overwrite=args.overwrite)
+    m = json.loads((path / "meta.json").read_text())
+    n_stages, slips = stage_counts(path / "stages.csv")
     print(
-        f"{scene.name} [{args.engine}]: {len(st)} stages, {slips} slip onsets, end: "
+        f"{scene.name} [{args.engine}]: {n_stages} stages, {slips} slip onsets, end: "
         f"{m['end_reason']}"
         f" ({m.get('end_detail', '')}), {m.get('wall_s', 0):.2f} s -> {path}"
     )

@@ -9,9 +9,12 @@ stress in every engine and runs can be compared stage by stage.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 TARGET_COLUMNS = [
     "stage",
@@ -34,6 +37,8 @@ def constant_p_rates(mu_sigma: float) -> tuple[float, float, float]:
 
 def stage_targets(scene) -> pd.DataFrame:
     """:func:`target_columns` as a DataFrame."""
+    import pandas as pd  # here, not at import: a GEM run needs none (decisions §20)
+
     columns = target_columns(scene)
     # text columns as lists, so pandas gives them its string dtype
     return pd.DataFrame(

@@ -9,10 +9,14 @@ flags with :mod:`gem.core.measures`. That is the "one implementation" of docs/mo
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import pandas as pd
 
 from gem.core import measures
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 CONTACT_COLUMNS = [
     "stage",
@@ -144,6 +148,8 @@ def contact_table(
     eps: float = measures.SLIP_EPS,
 ) -> pd.DataFrame:
     """Contacts of one stage; ``force`` is the force exerted by id1 on id2, ``normal`` id1→id2."""
+    import pandas as pd  # here, not at import: a GEM run needs none (decisions §20)
+
     return pd.DataFrame(
         contact_columns(stage, id1, id2, force, normal, branch, overlap, friction_deg, eps)
     )

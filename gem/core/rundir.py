@@ -19,12 +19,13 @@ import json
 import os
 import re
 import shutil
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from gem.core.records import (
     CONTACT_COLUMNS,
@@ -32,6 +33,9 @@ from gem.core.records import (
     recorded_stage_mask,
     resolve_contact_rule,
 )
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 FLOAT_FORMAT = "%.17g"  # repr-exact: slip tests and stress recomputation from files match memory
 # Columns allowed to be empty (undefined, not NaN-as-number): see measures.mu_sigma.
@@ -85,9 +89,18 @@ class Run:
 def stage_columns(stages) -> list[str]:
     """The stages table's column order: STAGE_COLUMNS, then the engine's own columns (of a
     DataFrame or a mapping of column names to arrays)."""
-    names = list(stages.columns if isinstance(stages, pd.DataFrame) else stages)
+    names = list(stages.columns if _is_frame(stages) else stages)
     cols = _effort_columns(names)
     return cols + [c for c in names if c not in cols]
+
+
+def _is_frame(table) -> bool:
+    """Whether ``table`` is a DataFrame, without importing pandas: pandas is imported where a
+    table is read or built as a DataFrame, not at import (a GEM run writes its directory
+    from arrays and needs none: decisions §20), and an object cannot be a DataFrame of a
+    pandas that no module has imported."""
+    pd = sys.modules.get("pandas")
+    return pd is not None and isinstance(table, pd.DataFrame)
 
 
 def table_columns(table) -> dict[str, np.ndarray]:
@@ -95,8 +108,10 @@ def table_columns(table) -> dict[str, np.ndarray]:
     columns as float64 with NaN for a missing value) or a mapping of names to arrays. The
     writer works on these: pandas 3 takes ~20-40 µs per column access here, and a stages
     table of 38 columns was selected, checked and written column by column several times."""
-    if not isinstance(table, pd.DataFrame):
+    if not _is_frame(table):
         return {name: np.asarray(values) for name, values in table.items()}
+    import pandas as pd
+
     out = {}
     for name, col in table.items():
         dtype = col.dtype
@@ -136,6 +151,8 @@ def stages_csv_text(columns: dict) -> str:
     with a comma, quote or line break, an empty one) or of another dtype goes to pandas."""
 
     def by_pandas():
+        import pandas as pd
+
         return pd.DataFrame(columns).to_csv(index=False, float_format=FLOAT_FORMAT, na_rep="")
 
     special = _CSV_SPECIAL.search
@@ -236,8 +253,12 @@ def write_contacts(contacts, path) -> None:
 
     cols = {}
     for c in CONTACT_COLUMNS:
-        dtype = np.int64 if c in INT_CONTACT_COLUMNS else np.float64
-        cols[c] = pa.array(np.asarray(contacts[c], dtype=dtype))
+        int_column = c in INT_CONTACT_COLUMNS
+        values = np.ascontiguousarray(contacts[c], dtype=np.int64 if int_column else np.float64)
+        # the array over the numpy buffer, as pa.array makes it, but without pa.array's test
+        # for pandas objects, which imports pandas (0.2 s of a GEM run's start-up: §20)
+        kind = pa.int64() if int_column else pa.float64()
+        cols[c] = pa.Array.from_buffers(kind, len(values), [None, pa.py_buffer(values)])
     floats = [c for c in CONTACT_COLUMNS if c not in INT_CONTACT_COLUMNS]
     # float64 mantissas barely compress as they are; split into byte streams (exponent
     # bytes together) they do: random141's GEM contacts 12.3 MB instead of 18.2 MB
@@ -260,6 +281,8 @@ def read_contacts(path) -> pd.DataFrame:
     """The contacts table of a run directory: ``contacts.parquet``, else the older
     ``contacts.csv.gz``; the same columns and dtypes either way. A file that is not such a
     table is :class:`BadInput` naming it."""
+    import pandas as pd
+
     from gem.core.errors import BadInput
 
     path = Path(path)
@@ -296,6 +319,8 @@ def read_stages(file) -> pd.DataFrame:
     numeric where it is a number, and finite (but MAY_BE_EMPTY). A file that is not such a
     table — hand-edited, truncated, NaN — is :class:`BadInput` naming file, column and row,
     never a comparison that silently skips the bad value."""
+    import pandas as pd
+
     from gem.core.errors import BadInput
 
     file = Path(file)
@@ -424,6 +449,17 @@ def recorded_stages(run: Run) -> set | None:
         return None
     mask = recorded_stage_mask(rec["rule"], run.stages, int(run.meta["n_spheres"]))
     return set(run.stages["stage"].to_numpy(int)[mask].tolist())
+
+
+def stage_counts(file) -> tuple[int, int]:
+    """(stages, slip onsets) of a stages.csv that a run has just written, for a one-line
+    summary (``gemwb run``): read with the csv module, since :func:`read_stages` imports
+    pandas, and that alone was 0.2 s of a GEM run's command (docs/decisions.md §20)."""
+    import csv
+
+    with open(file, newline="", encoding="utf-8") as f:
+        slips = [int(row["n_slip_onsets"]) for row in csv.DictReader(f)]
+    return len(slips), sum(slips)
 
 
 def read_run(path) -> Run:

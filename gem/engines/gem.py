@@ -11,7 +11,6 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-import pandas as pd
 
 from gem import __version__ as WORKBENCH_VERSION
 from gem.core import measures, records
@@ -167,6 +166,8 @@ def end_of_path(scene, targets, last_ok: int) -> tuple[str, str]:
 
 def simulate(scene, *, progress: bool | None = None):
     """Run the scene; returns (stages DataFrame, contacts DataFrame, meta dict)."""
+    import pandas as pd  # here, not at import: a GEM run needs none (decisions §20)
+
     stages, contacts, meta = simulate_tables(scene, progress=progress)
     return pd.DataFrame(stages), pd.DataFrame(contacts, columns=records.CONTACT_COLUMNS), meta
 
