@@ -96,6 +96,28 @@ def test_run_gem_writes_a_run_directory(tiny, tmp_path, capsys):
     assert json.loads((out / "meta.json").read_text())["engine"] == "gem"
 
 
+def test_run_gem_imports_no_pandas(tiny, tmp_path):
+    """Problem: `gemwb run` of the tiny scene on GEM in a fresh interpreter. Answer: its
+    summary line, and pandas never imported (a GEM run writes its directory from arrays;
+    pandas was 0.25 s of the command's start-up: docs/decisions.md §20)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from gem import cli; rc = cli.main(sys.argv[1:]); "
+        "print('pandas imported' if 'pandas' in sys.modules else 'no pandas'); sys.exit(rc)"
+    )
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [sys.executable, "-c", code, "run", str(tiny), "-o", str(out)],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "tiny [gem]: 7 stages" in r.stdout and r.stdout.split()[-2:] == ["no", "pandas"]
+    assert len(pd.read_csv(out / "stages.csv")) == 7
+
+
 def test_run_refuses_an_existing_directory(tiny, tmp_path, capsys):
     """Defect 5: `gemwb run … -o DIR` silently replaced DIR. Answer: an existing DIR is
     refused (exit 2 naming it, --overwrite suggested) and left untouched."""
