@@ -32,3 +32,27 @@ def test_tradeoff_gem_only_all_settings_converge(tmp_path):
     readme = (out / "README.md").read_text()
     assert "## Every run" in readme and "error_note" in readme
     assert "nan" not in readme.lower().replace("nanosec", "")
+
+
+def test_shipped_settings_ratio_takes_the_fastest_dem_engine():
+    """Problem: one scene's cells, GEM's increment ×1 (2 s) and both DEM engines' defaults
+    (YADE 30 s, LIGGGHTS 20 s), among other settings of each. Answer: GEM : DEM = 2/20
+    against LIGGGHTS, with each side's own error; a scene without a DEM default is left
+    out."""
+    from gem.studies.tradeoff import ERROR, shipped
+
+    cells = [
+        ("a", "gem", "increment", "×1", 2.0, 1e-6),
+        ("a", "gem", "increment", "×4", 0.5, 1e-5),
+        ("a", "yade", "default", "default", 30.0, 1e-4),
+        ("a", "liggghts", "default", "default", 20.0, 2e-4),
+        ("a", "liggghts", "timestep_factor", "0.4", 10.0, 3e-4),
+        ("b", "gem", "increment", "×1", 1.0, 1e-6),
+    ]
+    df = pd.DataFrame(cells, columns=["scene", "engine", "knob", "value", "wall_s", ERROR])
+    df["status"] = "ok"
+    got = shipped(df)
+    assert got["scene"].tolist() == ["a"]
+    row = got.iloc[0]
+    assert row["fastest DEM"] == "liggghts" and row["DEM wall s"] == 20.0
+    assert row["GEM : DEM"] == 0.1 and row["GEM error"] == 1e-6 and row["DEM error"] == 2e-4

@@ -348,6 +348,40 @@ def cheapest(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+SHIPPED = {"gem": ("increment", "×1")}  # (knob, value) of each engine's shipped setting
+SHIPPED_DEM = ("default", "default")
+
+
+def shipped(df: pd.DataFrame) -> pd.DataFrame:
+    """Each scene at its shipped settings (the scene as committed, nothing overridden: GEM's
+    increment ×1 and the DEM engines' defaults), timed in the same run: GEM's wall time and
+    error, the fastest DEM engine's, and their ratio (issue 12's 'in one run')."""
+    rows = []
+    for scene_name, g in df.groupby("scene", sort=False):
+        at = {
+            e: h[(h["knob"] == k) & (h["value"] == v) & (h["status"] == "ok")]
+            for e, h in g.groupby("engine")
+            for k, v in [SHIPPED.get(e, SHIPPED_DEM)]
+        }
+        gem_row, dem = at.get("gem"), [(e, h) for e, h in at.items() if e != "gem" and len(h)]
+        if gem_row is None or not len(gem_row) or not dem:
+            continue
+        engine, fastest = min(dem, key=lambda eh: float(eh[1]["wall_s"].iloc[0]))
+        gem_s, dem_s = float(gem_row["wall_s"].iloc[0]), float(fastest["wall_s"].iloc[0])
+        rows.append(
+            {
+                "scene": scene_name,
+                "GEM wall s": gem_s,
+                "GEM error": float(gem_row[ERROR].iloc[0]),
+                "fastest DEM": engine,
+                "DEM wall s": dem_s,
+                "DEM error": float(fastest[ERROR].iloc[0]),
+                "GEM : DEM": gem_s / dem_s,
+            }
+        )
+    return pd.DataFrame(rows)
+
+
 SCENE_SET = [
     ("fcc14_mu-1", "fcc14.toml", ("loading.mu_sigma=-1.0",)),
     ("fcc14_mu+1", "fcc14.toml", ("loading.mu_sigma=1.0",)),
@@ -449,6 +483,18 @@ def main(argv=None) -> int:
     lines += ["", "## Cheapest setting per error level", "", md_table(ch), ""]
     if ratios:
         lines += ["## GEM : fastest DEM at equal error", "", md_table(pd.DataFrame(ratios)), ""]
+    at_shipped = shipped(df)
+    if len(at_shipped):
+        lines += [
+            "## GEM : fastest DEM at the shipped settings",
+            "",
+            "Each scene as committed (GEM: increment ×1; DEM: `default`), timed in this run "
+            "like every other cell (a warm worker, the run and its directory; a DEM engine's "
+            "time includes starting it).",
+            "",
+            md_table(at_shipped),
+            "",
+        ]
     lines += [
         "## Every run",
         "",
