@@ -406,8 +406,10 @@ def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
         if res.converged:
             new = res.equilibrium
             loads = loaded_contacts(model, new.pairs, new.contacts)
-            closed = overlapping_contacts(model, new.pairs, new.contacts)
-            back = detached & internal & (closed > 0) & (closed != refused)
+            back = np.zeros(model.n, bool)
+            if detached.any():  # (most stages have no detached sphere to bring back)
+                closed = overlapping_contacts(model, new.pairs, new.contacts)
+                back = detached & internal & (closed > 0) & (closed != refused)
             if back.any():
                 # a contact of a detached sphere closed: rejoin, if the stage still converges
                 trial = detached & ~back
