@@ -1,7 +1,7 @@
 """gem-workbench: a reference quasi-static granular element method and its cross-checks.
 
 Public API (see :mod:`gem.api`): ``Packing``, ``fcc14``, ``Scene`` (``Scene.from_dict``),
-``load_scene``, ``run``, ``Run``, ``read_run``, ``compare_runs``, ``stage_targets``,
+``load_scene``, ``run``, ``run_to``, ``Run``, ``read_run``, ``compare_runs``, ``stage_targets``,
 ``write_report``, and the report figures ``plot_fig3``, ``plot_fig4``, ``plot_fig5``,
 ``plot_differences``, and ``sweep_grid`` (a parameter grid on Dask, docs/sweeps.md).
 Imported lazily so that ``gemwb`` starts fast.
@@ -12,6 +12,7 @@ __version__ = "0.1.0"
 _API = {
     "load_scene": "gem.api",
     "run": "gem.api",
+    "run_to": "gem.api",
     "read_run": "gem.api",
     "compare_runs": "gem.api",
     "stage_targets": "gem.api",

@@ -10,8 +10,9 @@
 Scenes without files: ``gem.Scene.from_dict(data, packing=gem.fcc14())`` with ``data`` the
 structure of a scene TOML minus ``[packing]``, and ``gem.Packing(pos=…, radius=…,
 boundary=…)`` for a packing of your own. ``gem.run`` keeps everything in memory and leaves
-no file behind unless ``out_dir`` is given. The CLI (``gemwb``) is a thin layer over these
-functions.
+no file behind unless ``out_dir`` is given; ``gem.run_to(scene, engine, out_dir)`` writes the
+run directory and returns its path without reading it back. The CLI (``gemwb``) is a thin
+layer over these functions.
 """
 
 from __future__ import annotations
@@ -102,8 +103,8 @@ def run(
 
 def run_to(
     scene,
-    engine: str = "gem",
-    out_dir="run",
+    engine: str,
+    out_dir,
     overrides=(),
     progress: bool | None = None,
     overwrite: bool = False,

@@ -254,7 +254,7 @@ def simulate_tables(scene, *, progress: bool | None = None):
                 st.overlap[keep],
                 st.fn[keep],
                 st.ft[keep],
-            )  # fmt: skip
+            )
         )
         # the stage's raw record: its stages.csv row is computed with all the others
         rows.append(
