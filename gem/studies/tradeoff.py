@@ -101,6 +101,27 @@ def sweeps(scene, engines) -> list[Setting]:
                         coarse + (f"gem.path_tolerance={turn!r}",),
                     )
                 )
+        # and each engine's convergence test loosened there: the cheapest settings are the
+        # coarse ones, so a looser test swept at the scene's increments alone never counted
+        for e in engines:
+            key, values = COARSE_CONVERGENCE[e]
+            if e != "gem" and key not in scene.data[e]:
+                continue
+            for tol in values:
+                loose = coarse + (f"{e}.{key}={tol!r}",)
+                if e != "gem":
+                    knob = f"increment, iso_increment, {key}"
+                    out.append(Setting(e, knob, f"×{f:g}, ×{f:g}, {tol:g}", loose))
+                    continue
+                for turn in COARSE_PATH_TOLERANCES:
+                    out.append(
+                        Setting(
+                            "gem",
+                            "increment, iso_increment, path_tolerance, tolerance",
+                            f"×{f:g}, ×{f:g}, {turn:g}, {tol:g}",
+                            loose + (f"gem.path_tolerance={turn!r}",),
+                        )
+                    )
     for e in [e for e in engines if e != "gem"]:
         d = scene.data[e]
         out.append(Setting(e, "default", "default", ()))
@@ -127,6 +148,13 @@ PATH_TOLERANCES = (0.0, 0.02, 0.005, 0.002, 0.0005)
 # YADE and LIGGGHTS were still getting faster at unchanged error, 3.1 and 2.1 s)
 COARSE_FACTORS = (4.0, 8.0, 16.0, 32.0)
 COARSE_PATH_TOLERANCES = (0.0, 0.02, 0.01, 0.005)  # GEM at the coarse increments
+# each engine's convergence test at the coarse increments: the two loosest values swept at
+# the scene's increments (GEM's Newton tolerance, the DEM engines' unbalanced-force ratio)
+COARSE_CONVERGENCE = {
+    "gem": ("tolerance", (1e-4, 1e-6)),
+    "yade": ("unbalanced_tol", (1e-2, 1e-3)),
+    "liggghts": ("unbalanced_tol", (1e-2, 1e-3)),
+}
 
 
 def reference_setting(scene, factor: int = REFERENCE_FACTOR, knob="reference") -> Setting:
