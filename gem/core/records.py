@@ -9,14 +9,9 @@ flags with :mod:`gem.core.measures`. That is the "one implementation" of docs/mo
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from gem.core import measures
-
-if TYPE_CHECKING:
-    import pandas as pd
 
 CONTACT_COLUMNS = [
     "stage",
@@ -136,25 +131,6 @@ def recorded_stage_mask(rule: str, stages, n_spheres: int) -> np.ndarray:
     )
 
 
-def contact_table(
-    stage: int,
-    id1,
-    id2,
-    force,
-    normal,
-    branch,
-    overlap,
-    friction_deg: float,
-    eps: float = measures.SLIP_EPS,
-) -> pd.DataFrame:
-    """Contacts of one stage; ``force`` is the force exerted by id1 on id2, ``normal`` id1→id2."""
-    import pandas as pd  # here, not at import: a GEM run needs none (decisions §20)
-
-    return pd.DataFrame(
-        contact_columns(stage, id1, id2, force, normal, branch, overlap, friction_deg, eps)
-    )
-
-
 def contact_columns(
     stage,
     id1,
@@ -166,8 +142,9 @@ def contact_columns(
     friction_deg: float,
     eps: float = measures.SLIP_EPS,
 ) -> dict:
-    """:func:`contact_table` as a dict of arrays (to collect stages and build one frame);
-    ``stage`` one number, or one per contact (the stages of a whole path at once)."""
+    """Contacts of one stage, or of a whole path at once (``stage`` one number, or one per
+    contact), as a dict of arrays; ``force`` is the force exerted by id1 on id2, ``normal``
+    id1→id2."""
     f = np.asarray(force, float).reshape(-1, 3)
     n = np.asarray(normal, float).reshape(-1, 3)
     l = np.asarray(branch, float).reshape(-1, 3)
@@ -203,11 +180,54 @@ def sliding_keys(contacts) -> set:
     )
 
 
-def stage_stress(contacts, volume: float) -> np.ndarray:
-    """The full 3×3 Love–Weber stress of one stage's contact table or
-    :func:`contact_columns` dict."""
-    column = lambda *k: np.column_stack([np.asarray(contacts[c], float) for c in k])  # noqa: E731
-    return measures.love_weber_stress(column("fx", "fy", "fz"), column("lx", "ly", "lz"), volume)
+def path_records(
+    stage,
+    lengths,
+    id1,
+    id2,
+    force,
+    normal,
+    branch,
+    overlap,
+    volumes,
+    friction_deg: float,
+    eps: float = measures.SLIP_EPS,
+) -> tuple[dict, dict]:
+    """The recorded stages of a path at once, from their contacts in stage order (``stage``
+    and ``volumes`` one per stage, ``lengths`` its number of contact rows): the contacts
+    table (:func:`contact_columns`, one call) and, per stage, what its stages.csv row takes
+    from its contacts — the Love–Weber stress (measures.love_weber_stress of its rows), the
+    loaded (fn > 0) and sliding contacts and those sliding now that did not at the stage
+    before (the first stage: against none). Per stage the arithmetic is that of the
+    stage's own rows, in their order, so every number is the one a stage-by-stage record
+    gives (GEM and the DEM engines alike). Returns (table, {name: one value per stage})."""
+    lengths = np.asarray(lengths, int)
+    force = np.asarray(force, float).reshape(-1, 3)
+    branch = np.asarray(branch, float).reshape(-1, 3)
+    table = contact_columns(
+        np.repeat(np.asarray(stage, int), lengths),
+        id1,
+        id2,
+        force,
+        normal,
+        branch,
+        overlap,
+        friction_deg,
+        eps,
+    )
+    loaded = table["fn"] > 0
+    ends = np.cumsum(lengths)
+    per_stage: dict[str, list] = {k: [] for k in ("sigma", "n_contacts", "n_sliding")}
+    per_stage["n_slip_onsets"] = []
+    previous: set = set()
+    for a, b, volume in zip(ends - lengths, ends, volumes):
+        now = sliding_keys({k: table[k][a:b] for k in ("sliding", "id1", "id2")})
+        per_stage["sigma"].append(measures.love_weber_stress(force[a:b], branch[a:b], volume))
+        per_stage["n_contacts"].append(int(loaded[a:b].sum()))
+        per_stage["n_sliding"].append(len(now))
+        per_stage["n_slip_onsets"].append(len(now - previous))
+        previous = now
+    return table, per_stage
 
 
 def stage_columns(
@@ -276,45 +296,3 @@ def stage_columns(
         "volume": floats(volume),
         "stress_asymmetry": np.array([measures.stress_asymmetry(s) for s in sigma]),
     }
-
-
-def stage_row(
-    *,
-    stage: int,
-    phase: str,
-    targets,
-    contacts: pd.DataFrame,
-    strain,
-    volume: float,
-    previous_sliding: set,
-    converged: bool,
-    effort_name: str,
-    effort: int,
-    residual: float,
-    wall_s: float,
-) -> dict:
-    """One stages.csv row from a stage's contact table or :func:`contact_columns` dict
-    (stress recomputed from contacts): :func:`stage_columns` for one stage, as Python
-    scalars. Returns (the row, the stage's sliding set).
-
-    ``effort_name`` is ``iterations`` (GEM) or ``steps`` (DEM): the column "effort" of
-    :data:`STAGE_COLUMNS` takes that name in the file.
-    """
-    now = sliding_keys(contacts)
-    cols = stage_columns(
-        stage=stage,
-        phase=phase,
-        targets=targets,
-        sigma=stage_stress(contacts, volume),
-        strain=strain,
-        volume=volume,
-        n_contacts=int((np.asarray(contacts["fn"]) > 0).sum()),
-        n_sliding=len(now),
-        n_slip_onsets=len(now - previous_sliding),
-        converged=converged,
-        effort_name=effort_name,
-        effort=effort,
-        residual=residual,
-        wall_s=wall_s,
-    )
-    return {k: v[0].item() if hasattr(v[0], "item") else v[0] for k, v in cols.items()}, now

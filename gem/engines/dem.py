@@ -170,74 +170,88 @@ def _join(reader) -> None:
         reader.join(timeout=30)
 
 
-def assemble(
-    scene, raw: RawRun, packing, slip_eps: float
-) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
-    """Neutral raw tables -> stages/contacts (docs/formats.md §3), stress recomputed from the
-    contacts (docs/model.md §6);
-    slip flags with the engine's ``slip_eps`` (recorded in meta.json)."""
-    from gem.core.loadpath import stage_targets
+def assemble(scene, raw: RawRun, packing, slip_eps: float) -> tuple[dict, dict, dict]:
+    """Neutral raw tables -> stages/contacts columns (docs/formats.md §3), stress recomputed
+    from the contacts (docs/model.md §6, records.path_records, as GEM's records are made);
+    slip flags with the engine's ``slip_eps`` (recorded in meta.json). The raw tables are
+    read into arrays once; per stage only its branch vectors and its volume (the hull of
+    the boundary centres) are computed. Selecting each stage's rows from DataFrames was
+    most of the time a DEM cell of the trade-off study spent outside the engine
+    (docs/decisions.md §20)."""
+    from gem.core.loadpath import target_columns
     from gem.core.measures import hull_volume
 
-    control = stage_targets(scene).set_index("stage")[["control", "target_ez"]]
     friction = scene.data["contact"]["friction_deg"]
     p0 = scene.data["loading"]["p0"]
     boundary_ids = np.flatnonzero(packing.boundary)
-    stage_rows, contact_tables = [], []
-    previous: set = set()
-    worst_check = 0.0
     conv = raw.stages[raw.stages["converged"] == 1]
-    # one pass over the tables, not one filter per stage (random141: 2000 stages)
-    contacts_by_stage = dict(tuple(raw.contacts.groupby("stage", sort=False)))
-    positions_by_stage = dict(tuple(raw.positions.groupby("stage", sort=False)))
-    empty = raw.contacts.iloc[:0]
-    for row in conv.itertuples(index=False):
-        c = contacts_by_stage.get(row.stage, empty)
-        pos = positions_by_stage[row.stage].sort_values("id")
-        xyz = pos[["x", "y", "z"]].to_numpy()
-        i1, i2 = c["id1"].to_numpy(int), c["id2"].to_numpy(int)
-        table = records.contact_table(
-            row.stage,
-            i1,
-            i2,
-            c[["fx", "fy", "fz"]].to_numpy(),
-            c[["nx", "ny", "nz"]].to_numpy(),
-            xyz[i2] - xyz[i1],
-            c["overlap"].to_numpy(),
-            friction,
-            eps=slip_eps,
-        )
-        volume = hull_volume(xyz[boundary_ids])
-        rec, previous = records.stage_row(
-            stage=int(row.stage),
-            phase=row.phase,
-            targets=(row.target_sx, row.target_sy, row.target_sz),
-            contacts=table,
-            strain=(row.ex, row.ey, row.ez),
-            volume=volume,
-            previous_sliding=previous,
-            converged=True,
-            effort_name="steps",
-            effort=int(row.steps),
-            residual=float(row.unbalanced),
-            wall_s=float(row.wall_s),
-        )
-        check = max(abs(rec[k] - getattr(row, k)) for k in ("sx", "sy", "sz")) / p0
-        worst_check = max(worst_check, check)
-        rec.update(engine_sx=float(row.sx), engine_sy=float(row.sy), engine_sz=float(row.sz))
-        if int(row.stage) in control.index:  # mixed control: stages matched by target_ez
-            rec.update(
-                control=str(control.at[int(row.stage), "control"]),
-                target_ez=float(control.at[int(row.stage), "target_ez"]),
-            )
-        stage_rows.append(rec)
-        contact_tables.append(table)
-    stages = pd.DataFrame(stage_rows)
-    contacts = (
-        pd.concat(contact_tables, ignore_index=True)
-        if contact_tables
-        else pd.DataFrame(columns=records.CONTACT_COLUMNS)
+    stage = conv["stage"].to_numpy(int)
+    # each stage's contact rows in the order the engine wrote them, its positions by id
+    c = raw.contacts
+    c_stage = c["stage"].to_numpy(int)
+    c_order = np.argsort(c_stage, kind="stable")
+    c_lo = np.searchsorted(c_stage[c_order], stage, "left")
+    c_hi = np.searchsorted(c_stage[c_order], stage, "right")
+    ids = c[["id1", "id2"]].to_numpy(int)[c_order]
+    force = c[["fx", "fy", "fz"]].to_numpy(float)[c_order]
+    normal = c[["nx", "ny", "nz"]].to_numpy(float)[c_order]
+    overlap = c["overlap"].to_numpy(float)[c_order]
+    ps = raw.positions
+    p_stage = ps["stage"].to_numpy(int)
+    p_order = np.lexsort((ps["id"].to_numpy(int), p_stage))
+    p_lo = np.searchsorted(p_stage[p_order], stage, "left")
+    p_hi = np.searchsorted(p_stage[p_order], stage, "right")
+    xyz_all = ps[["x", "y", "z"]].to_numpy(float)[p_order]
+    rows = np.concatenate([np.arange(a, b) for a, b in zip(c_lo, c_hi)] or [np.zeros(0, int)])
+    branch, volumes = [], []
+    for s_, a, b, pa, pb in zip(stage, c_lo, c_hi, p_lo, p_hi):
+        if pa == pb:
+            raise EngineError(f"no sphere positions recorded for stage {s_}")
+        xyz = xyz_all[pa:pb]
+        branch.append(xyz[ids[a:b, 1]] - xyz[ids[a:b, 0]])
+        volumes.append(hull_volume(xyz[boundary_ids]))
+    table, per_stage = records.path_records(
+        stage,
+        c_hi - c_lo,
+        ids[rows, 0],
+        ids[rows, 1],
+        force[rows],
+        normal[rows],
+        np.concatenate(branch) if branch else np.zeros((0, 3)),
+        overlap[rows],
+        volumes,
+        friction,
+        eps=slip_eps,
     )
+    number = lambda col, kind=float: conv[col].to_numpy(kind)  # noqa: E731
+    stages = records.stage_columns(
+        stage=stage,
+        phase=conv["phase"].to_numpy(object),
+        targets=np.column_stack([number(f"target_s{a}") for a in "xyz"]),
+        strain=np.column_stack([number(f"e{a}") for a in "xyz"]),
+        volume=volumes,
+        converged=True,
+        effort_name="steps",
+        effort=number("steps", int),
+        residual=number("unbalanced"),
+        wall_s=number("wall_s"),
+        **per_stage,
+    )
+    for a in "xyz":
+        stages[f"engine_s{a}"] = number(f"s{a}")
+    worst_check = 0.0
+    if len(stage):
+        gap = np.column_stack([np.abs(stages[f"s{a}"] - number(f"s{a}")) for a in "xyz"])
+        worst_check = float(gap.max()) / p0
+    # mixed control: stages are matched by target_ez (as in GEM's runs)
+    targets = target_columns(scene)
+    at = np.minimum(np.searchsorted(targets["stage"], stage), len(targets["stage"]) - 1)
+    known = targets["stage"][at] == stage  # a stage of the load path (every one the
+    # scripts run): the others get no control (NaN, which the run writer refuses)
+    stages["control"] = np.where(known, targets["control"][at], None).astype(object)
+    stages["target_ez"] = np.where(known, targets["target_ez"][at], np.nan).astype(float)
+    if not len(stage):
+        stages = {}  # no converged stage: stages.csv is its header
     failed = raw.stages[raw.stages["converged"] == 0]
     info = {
         "stress_check_max_rel": worst_check,
@@ -249,7 +263,7 @@ def assemble(
         "failed_stage_steps": int(failed["steps"].iloc[0]) if len(failed) else None,
         "total_steps": int(raw.stages["steps"].sum()),
     }
-    return stages, contacts, info
+    return stages, table, info
 
 
 SERVO_SIGN_CHANGES = re.compile(r"servo error sign changes (\d+) in ([\d.]+) checks")

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from gem import __version__ as WORKBENCH_VERSION
-from gem.core import measures, records
+from gem.core import records
 from gem.engines import base_meta, now_iso
 from gem.core.errors import EngineError
 from gem.core.loadpath import boundary_centre, stage_targets, target_columns
@@ -362,46 +362,32 @@ class StageContacts(NamedTuple):
 
 
 def contact_records(raws: list[StageContacts], rows: list[dict], contact: dict):
-    """The contacts table of the stages (records.contact_columns, once over the path) and
-    each stage's Love–Weber stress (measures.love_weber_stress of its rows), counts of
-    loaded, sliding and newly sliding contacts (records.sliding_keys of its rows against
-    the stage before) and the energy its springs store. Per stage the arithmetic is that of
-    the stage's own arrays, so every number is the one a stage-by-stage record gives.
+    """The contacts table of the stages and what each stage's row takes from its contacts
+    (records.path_records, as the DEM engines' records are made), and the energy its
+    springs store (from the solver's own normal and tangential forces).
     Returns (contacts columns, {name: per-stage values})."""
     if not raws:
         return {}, {}
     lengths = [len(r.fn) for r in raws]
     cat = lambda field: np.concatenate([getattr(r, field) for r in raws])  # noqa: E731
-    pairs, force, branch = cat("pairs"), cat("force"), cat("branch")
-    table = records.contact_columns(
-        np.repeat([r["stage"] for r in rows], lengths),
+    pairs = cat("pairs")
+    table, per_stage = records.path_records(
+        [r["stage"] for r in rows],
+        lengths,
         pairs[:, 0],
         pairs[:, 1],
-        force,
+        cat("force"),
         cat("normal"),
-        branch,
+        cat("branch"),
         cat("overlap"),
+        [r["volume"] for r in rows],
         contact["friction_deg"],
     )
-    ft_norm = np.linalg.norm(cat("ft"), axis=1)
-    fn_solver = cat("fn")
-    loaded = table["fn"] > 0
-    ends = np.cumsum(lengths)
-    per_stage = {k: [] for k in ("sigma", "n_contacts", "n_sliding", "n_slip_onsets")}
-    per_stage["stored_energy"] = []
-    previous: set = set()
-    for a, b, row in zip(ends - lengths, ends, rows):
-        now = records.sliding_keys({k: table[k][a:b] for k in ("sliding", "id1", "id2")})
-        per_stage["sigma"].append(
-            measures.love_weber_stress(force[a:b], branch[a:b], row["volume"])
-        )
-        per_stage["n_contacts"].append(int(loaded[a:b].sum()))  # as records.stage_row counts
-        per_stage["n_sliding"].append(len(now))
-        per_stage["n_slip_onsets"].append(len(now - previous))
-        per_stage["stored_energy"].append(
-            spring_energy(fn_solver[a:b], ft_norm[a:b], contact["kn"], contact["kt"])
-        )
-        previous = now
+    ft_norm, fn_solver, ends = np.linalg.norm(cat("ft"), axis=1), cat("fn"), np.cumsum(lengths)
+    per_stage["stored_energy"] = [
+        spring_energy(fn_solver[a:b], ft_norm[a:b], contact["kn"], contact["kt"])
+        for a, b in zip(ends - lengths, ends)
+    ]
     return table, per_stage
 
 
