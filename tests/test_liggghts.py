@@ -258,6 +258,39 @@ def test_contacts_from_local_orders_ids_and_flips_force():
     assert c.loc[0, "overlap"] == 1e-3
 
 
+def _dump_block(step, values, item="ENTRIES", cols=("c_a", "c_b", "c_c")):
+    """A LAMMPS dump block as write_dump writes it: %.17g numbers, a space after each."""
+    rows = "".join(" ".join(f"{v:.17g}" for v in row) + " \n" for row in values)
+    head = "NUMBER OF ENTRIES" if item == "ENTRIES" else "NUMBER OF ATOMS"
+    bounds = "ITEM: BOX BOUNDS mm mm mm\n-1 1\n-1 1\n-1 1\n"
+    return f"ITEM: TIMESTEP\n{step}\nITEM: {head}\n{len(values)}\n{bounds}" + (
+        f"ITEM: {item} {' '.join(cols)} \n{rows}"
+    )
+
+
+def test_dump_blocks_read_back_every_number_exactly(tmp_path):
+    """Three dump blocks (2, 0 and 3 rows of 3 numbers, among them 0.1 + 0.2, a subnormal,
+    -0.0, 1e308 and nan) read back as (timestep, columns, rows) with every float the one
+    written: %.17g round-trips a double, so the reader must be correctly rounded. A block
+    with fewer lines than its header counts is unreadable, not short."""
+    rng = np.random.default_rng(7)
+    a = np.array([[0.1 + 0.2, 5e-324, -0.0], [1e308, math.nan, 37.0]])
+    c = rng.normal(size=(3, 3)) * 10.0 ** rng.integers(-300, 300, size=(3, 3))
+    path = tmp_path / "x.dump"
+    path.write_text(_dump_block(100, a) + _dump_block(200, []) + _dump_block(300, c))
+    blocks = list(L._blocks(path))
+    assert [(step, cols, arr.shape) for step, cols, arr in blocks] == [
+        (100, ["c_a", "c_b", "c_c"], (2, 3)),
+        (200, ["c_a", "c_b", "c_c"], (0, 3)),
+        (300, ["c_a", "c_b", "c_c"], (3, 3)),
+    ]
+    for (_, _, got), want in zip(blocks, (a, np.zeros((0, 3)), c)):
+        assert np.array_equal(got.view(np.int64), want.view(np.int64))
+    path.write_text(_dump_block(100, a).replace("ENTRIES\n2", "ENTRIES\n3"))
+    with pytest.raises(ValueError, match="x.dump: 2 data lines where its headers count 3"):
+        list(L._blocks(path))
+
+
 def test_exported_deck_text(tmp_path):
     """The exported fcc14 deck (no LIGGGHTS needed to write it).
 

@@ -184,12 +184,14 @@ def assemble(scene, raw: RawRun, packing, slip_eps: float) -> tuple[dict, dict, 
     friction = scene.data["contact"]["friction_deg"]
     p0 = scene.data["loading"]["p0"]
     boundary_ids = np.flatnonzero(packing.boundary)
-    conv = raw.stages[raw.stages["converged"] == 1]
+    conv = raw.stages[raw.stages["converged"] == 1].sort_values("stage", kind="stable")
     stage = conv["stage"].to_numpy(int)
-    # each stage's contact rows in the order the engine wrote them, its positions by id
+    # the converged stages' contact rows, stage by stage in the order the engine wrote them
+    # (a failed stage's rows left out), and each stage's positions by sphere id
     c = raw.contacts
     c_stage = c["stage"].to_numpy(int)
     c_order = np.argsort(c_stage, kind="stable")
+    c_order = c_order[np.isin(c_stage[c_order], stage)]
     c_lo = np.searchsorted(c_stage[c_order], stage, "left")
     c_hi = np.searchsorted(c_stage[c_order], stage, "right")
     ids = c[["id1", "id2"]].to_numpy(int)[c_order]
@@ -202,7 +204,6 @@ def assemble(scene, raw: RawRun, packing, slip_eps: float) -> tuple[dict, dict, 
     p_lo = np.searchsorted(p_stage[p_order], stage, "left")
     p_hi = np.searchsorted(p_stage[p_order], stage, "right")
     xyz_all = ps[["x", "y", "z"]].to_numpy(float)[p_order]
-    rows = np.concatenate([np.arange(a, b) for a, b in zip(c_lo, c_hi)] or [np.zeros(0, int)])
     branch, volumes = [], []
     for s_, a, b, pa, pb in zip(stage, c_lo, c_hi, p_lo, p_hi):
         if pa == pb:
@@ -213,12 +214,12 @@ def assemble(scene, raw: RawRun, packing, slip_eps: float) -> tuple[dict, dict, 
     table, per_stage = records.path_records(
         stage,
         c_hi - c_lo,
-        ids[rows, 0],
-        ids[rows, 1],
-        force[rows],
-        normal[rows],
+        ids[:, 0],
+        ids[:, 1],
+        force,
+        normal,
         np.concatenate(branch) if branch else np.zeros((0, 3)),
-        overlap[rows],
+        overlap,
         volumes,
         friction,
         eps=slip_eps,

@@ -479,47 +479,72 @@ def export(scene, out_dir: Path, *, strain_stages=None, strain_step: float = 2e-
 # --------------------------------------------------------------------------- parse
 
 
+_BLOCK_HEAD = re.compile(
+    rb"ITEM: TIMESTEP\n(\d+)\nITEM: NUMBER OF \w+\n(\d+)\n(?:(?!ITEM: (?:ATOMS|ENTRIES))[^\n]*\n)*"
+    rb"ITEM: (?:ATOMS|ENTRIES) ([^\n]*)\n"
+)
+
+
 def _blocks(path: Path):
     """LAMMPS dump blocks: yields (timestep, header columns, ndarray rows).
 
-    All data lines are parsed in one go by pandas' C reader (round-trip exact for the
-    ``%.17g`` numbers), then split into blocks.
+    The data lines of every block are parsed in one go by pyarrow's CSV reader (correctly
+    rounded, so exact for the ``%.17g`` numbers the decks write), then split into blocks.
+    The blocks are found on the bytes: a shipped random141 path dumps 68 MB of contacts,
+    whose line-by-line splitting and pandas' reader took 1.2 s (decisions §21).
     """
-    import io
-
     if not path.is_file():
         return
-    lines = path.read_text().splitlines()
-    i, n = 0, len(lines)
-    heads, body = [], []
-    while i < n:
-        if not lines[i].startswith("ITEM: TIMESTEP"):
-            i += 1
-            continue
-        step = int(lines[i + 1])
-        count = int(lines[i + 3])
-        j = i + 4
-        while not lines[j].startswith("ITEM: ATOMS") and not lines[j].startswith("ITEM: ENTRIES"):
-            j += 1
-        cols = lines[j].split()[2:]
-        heads.append((step, cols, count))
-        body.extend(lines[j + 1 : j + 1 + count])
-        i = j + 1 + count
+    data = path.read_bytes()
+    heads, pieces = [], []
+    at = data.find(b"ITEM: TIMESTEP")
+    while at >= 0:
+        m = _BLOCK_HEAD.match(data, at)
+        if m is None:
+            raise ValueError(f"{path.name}: unreadable block header at byte {at}")
+        heads.append((int(m[1]), m[3].decode().split(), int(m[2])))
+        at = data.find(b"ITEM: TIMESTEP", m.end())
+        pieces.append(data[m.end() : at if at >= 0 else len(data)])
     if not heads:
         return
     ncol = len(heads[0][1])
-    if body:
-        arr = pd.read_csv(
-            io.StringIO("\n".join(body)), sep=r"\s+", header=None, dtype=float
-        ).to_numpy()
-    else:
-        arr = np.zeros((0, ncol))
-    if arr.shape[1] != ncol or any(len(h[1]) != ncol for h in heads):
+    if any(len(h[1]) != ncol for h in heads):
         raise ValueError(f"{path.name}: inconsistent number of columns")
+    lines = sum(h[2] for h in heads)
+    arr = _numbers(b"".join(pieces), ncol) if lines else np.zeros((0, ncol))
+    if len(arr) != lines:
+        raise ValueError(f"{path.name}: {len(arr)} data lines where its headers count {lines}")
     start = 0
     for step, cols, count in heads:
         yield step, cols, arr[start : start + count]
         start += count
+
+
+def _numbers(body: bytes, ncol: int) -> np.ndarray:
+    """Space-separated lines of ``ncol`` numbers (LAMMPS ends each with a space) -> array."""
+    import pyarrow as pa
+    from pyarrow import csv
+
+    names = [f"c{i}" for i in range(ncol + 1)]  # the last: empty, after the trailing space
+    trailing = body[: body.find(b"\n")].endswith(b" ")
+    table = csv.read_csv(
+        pa.py_buffer(body),
+        # one thread: a sweep runs one task per core, and a second thread would be timed
+        # against whichever run shares the core
+        read_options=csv.ReadOptions(column_names=names[: ncol + trailing], use_threads=False),
+        parse_options=csv.ParseOptions(delimiter=" "),
+        convert_options=csv.ConvertOptions(
+            column_types={c: pa.float64() for c in names[:ncol]},
+            include_columns=names[:ncol],
+            null_values=[],  # 'nan' is a number here (a blown-up run), an empty field an error
+        ),
+    )
+    # column-major, as pandas' reader gave it: np.einsum rounds a row's dot product by the
+    # layout (the last bit of fn and ft), so the run's contacts keep their bytes
+    out = np.empty((table.num_rows, ncol), order="F")
+    for i, c in enumerate(names[:ncol]):
+        out[:, i] = table[c].to_numpy()
+    return out
 
 
 def contacts_from_local(arr: np.ndarray, stage=None) -> pd.DataFrame:

@@ -91,37 +91,23 @@ def sweeps(scene, engines) -> list[Setting]:
         coarse = shear_increment(f) + consolidation_increment(f)
         for e in engines:
             out.append(Setting(e, "increment, iso_increment", f"×{f:g}, ×{f:g}", coarse))
-        if "gem" in engines:
-            for turn in COARSE_PATH_TOLERANCES:
-                out.append(
-                    Setting(
-                        "gem",
-                        "increment, iso_increment, path_tolerance",
-                        f"×{f:g}, ×{f:g}, {turn:g}",
-                        coarse + (f"gem.path_tolerance={turn!r}",),
-                    )
-                )
         # and each engine's convergence test loosened there: the cheapest settings are the
         # coarse ones, so a looser test swept at the scene's increments alone never counted
-        for e in engines:
-            key, values = COARSE_CONVERGENCE[e]
-            if e != "gem" and key not in scene.data[e]:
-                continue
-            for tol in values:
-                loose = coarse + (f"{e}.{key}={tol!r}",)
-                if e != "gem":
-                    knob = f"increment, iso_increment, {key}"
-                    out.append(Setting(e, knob, f"×{f:g}, ×{f:g}, {tol:g}", loose))
-                    continue
+        if "gem" in engines:
+            key, values = COARSE_CONVERGENCE["gem"]
+            for tol in (None,) + values:  # None: the scene's own Newton tolerance
+                loose = () if tol is None else (f"gem.{key}={tol!r}",)
                 for turn in COARSE_PATH_TOLERANCES:
-                    out.append(
-                        Setting(
-                            "gem",
-                            "increment, iso_increment, path_tolerance, tolerance",
-                            f"×{f:g}, ×{f:g}, {turn:g}, {tol:g}",
-                            loose + (f"gem.path_tolerance={turn!r}",),
-                        )
-                    )
+                    knob = "increment, iso_increment, path_tolerance" + ", tolerance" * bool(loose)
+                    value = f"×{f:g}, ×{f:g}, {turn:g}" + (f", {tol:g}" if loose else "")
+                    turned = (f"gem.path_tolerance={turn!r}",)
+                    out.append(Setting("gem", knob, value, coarse + loose + turned))
+        for e in [e for e in engines if e != "gem"]:
+            key, values = COARSE_CONVERGENCE[e]
+            for tol in values if key in scene.data[e] else ():
+                knob = f"increment, iso_increment, {key}"
+                loose = coarse + (f"{e}.{key}={tol!r}",)
+                out.append(Setting(e, knob, f"×{f:g}, ×{f:g}, {tol:g}", loose))
     for e in [e for e in engines if e != "gem"]:
         d = scene.data[e]
         out.append(Setting(e, "default", "default", ()))
@@ -386,11 +372,10 @@ def shipped(df: pd.DataFrame) -> pd.DataFrame:
     error, the fastest DEM engine's, and their ratio (issue 12's 'in one run')."""
     rows = []
     for scene_name, g in df.groupby("scene", sort=False):
-        at = {
-            e: h[(h["knob"] == k) & (h["value"] == v) & (h["status"] == "ok")]
-            for e, h in g.groupby("engine")
-            for k, v in [SHIPPED.get(e, SHIPPED_DEM)]
-        }
+        at = {}
+        for e, h in g.groupby("engine"):
+            knob, value = SHIPPED.get(e, SHIPPED_DEM)
+            at[e] = h[(h["knob"] == knob) & (h["value"] == value) & (h["status"] == "ok")]
         gem_row, dem = at.get("gem"), [(e, h) for e, h in at.items() if e != "gem" and len(h)]
         if gem_row is None or not len(gem_row) or not dem:
             continue
