@@ -7,7 +7,7 @@ less than the smallest error reported), then one-at-a-time sweeps around each en
 GEM: stress increment ×4 … ×1/8, Newton tolerance 1e-4 … 1e-12, small vs updated geometry;
 YADE / LIGGGHTS: damping, timestep factor, settling (unbalanced-force) tolerance, servo
 gain, density scaling; every engine: the consolidation increment ×4, and both increments
-×4, ×8, ×16 and ×32 (GEM there also at coarse path tolerances). Each run's error
+×4, ×8, … ×128 (GEM there also at coarse path tolerances). Each run's error
 against the reference — γoct and εv at the run's own shear stages, the reference
 interpolated there in target σz (exact at common stages), RMS and max relative to the
 reference's max; the stress ratio of the first slip; the end of path — and its cost
@@ -53,10 +53,10 @@ def sweeps(scene, engines) -> list[Setting]:
     inc = scene.data["loading"]["increment"]
     max_st = scene.data["loading"]["max_stages"]
 
-    def shear_increment(f):  # the shear increment ×f, over as much of the path
+    def shear_increment(f):  # the shear increment ×f, over at least as much of the path
         return (
             f"loading.increment={inc * f!r}",
-            f"loading.max_stages={max(1, int(round(max_st / f)))}",
+            f"loading.max_stages={max(1, math.ceil(max_st / f))}",
         )
 
     def consolidation_increment(f):  # the consolidation increment ×f
@@ -130,9 +130,12 @@ def sweeps(scene, engines) -> list[Setting]:
 REFERENCE_FACTOR = 16
 REFERENCE_PATH_TOLERANCE = 0.0005  # a quarter of the default: GEM's error is about linear in it
 PATH_TOLERANCES = (0.0, 0.02, 0.005, 0.002, 0.0005)
-# both increments ×f: the cheap end of every engine's trade (×32: at ×16, random141's
-# YADE and LIGGGHTS were still getting faster at unchanged error, 3.1 and 2.1 s)
-COARSE_FACTORS = (4.0, 8.0, 16.0, 32.0)
+# both increments ×f: the cheap end of every engine's trade. ×32 because at ×16 random141's
+# YADE and LIGGGHTS were still getting faster at unchanged error (3.1 and 2.1 s); ×64 and
+# ×128 because at ×32 GEM's cheapest run at error <= 1e-3 was still at 1.2e-4, so the sweep
+# ended before GEM's trade did (random141 at ×64 / ×128: GEM 1.8e-4 / 1.7e-4, LIGGGHTS
+# 1.1e-3 / 1.8e-3, YADE 1.6e-3 / 3.1e-3; decisions §21)
+COARSE_FACTORS = (4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
 COARSE_PATH_TOLERANCES = (0.0, 0.02, 0.01, 0.005)  # GEM at the coarse increments
 # each engine's convergence test at the coarse increments: the two loosest values swept at
 # the scene's increments (GEM's Newton tolerance, the DEM engines' unbalanced-force ratio)
