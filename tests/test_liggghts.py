@@ -270,14 +270,15 @@ def _dump_block(step, values, item="ENTRIES", cols=("c_a", "c_b", "c_c")):
 
 def test_dump_blocks_read_back_every_number_exactly(tmp_path):
     """Three dump blocks (2, 0 and 3 rows of 3 numbers, among them 0.1 + 0.2, a subnormal,
-    -0.0, 1e308 and nan) read back as (timestep, columns, rows) with every float the one
-    written: %.17g round-trips a double, so the reader must be correctly rounded. A block
-    with fewer lines than its header counts is unreadable, not short."""
+    -0.0, 1e308 and nan; the last headed as a positions dump is) read back as (timestep,
+    columns, rows) with every float the one written: %.17g round-trips a double, so the
+    reader must be correctly rounded. A block with fewer lines than its header counts is
+    unreadable, not short."""
     rng = np.random.default_rng(7)
     a = np.array([[0.1 + 0.2, 5e-324, -0.0], [1e308, math.nan, 37.0]])
     c = rng.normal(size=(3, 3)) * 10.0 ** rng.integers(-300, 300, size=(3, 3))
     path = tmp_path / "x.dump"
-    path.write_text(_dump_block(100, a) + _dump_block(200, []) + _dump_block(300, c))
+    path.write_text(_dump_block(100, a) + _dump_block(200, []) + _dump_block(300, c, "ATOMS"))
     blocks = list(L._blocks(path))
     assert [(step, cols, arr.shape) for step, cols, arr in blocks] == [
         (100, ["c_a", "c_b", "c_c"], (2, 3)),

@@ -97,8 +97,8 @@ def sweeps(scene, engines) -> list[Setting]:
             key, values = COARSE_CONVERGENCE["gem"]
             for tol in (None,) + values:  # None: the scene's own Newton tolerance
                 loose = () if tol is None else (f"gem.{key}={tol!r}",)
+                knob = "increment, iso_increment, path_tolerance" + (", tolerance" if loose else "")
                 for turn in COARSE_PATH_TOLERANCES:
-                    knob = "increment, iso_increment, path_tolerance" + ", tolerance" * bool(loose)
                     value = f"×{f:g}, ×{f:g}, {turn:g}" + (f", {tol:g}" if loose else "")
                     turned = (f"gem.path_tolerance={turn!r}",)
                     out.append(Setting("gem", knob, value, coarse + loose + turned))
