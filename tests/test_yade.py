@@ -250,16 +250,16 @@ def test_stage_budget_ends_path_and_parallel_runs_do_not_collide(tmp_path):
         tmp_path / "starved",
     )
     results = {}
-    held = []
+    held = {}
     for port in HELD_PORTS:
         sock = socket.socket()
         try:
             sock.bind(("", port))
             sock.listen(1)
-        except OSError:  # in use already: just as good
+        except OSError:  # in use already, by a process that may free it at any time
             sock.close()
             continue
-        held.append(sock)
+        held[port] = sock
 
     def go(name, script):
         results[name] = _run_script(script)
@@ -269,7 +269,7 @@ def test_stage_budget_ends_path_and_parallel_runs_do_not_collide(tmp_path):
         t.start()
     for t in threads:
         t.join()
-    for sock in held:
+    for sock in held.values():
         sock.close()
     ports = {}
     for name, res in results.items():
@@ -279,8 +279,10 @@ def test_stage_budget_ends_path_and_parallel_runs_do_not_collide(tmp_path):
             re.search(r"TCP python prompt on \S+:(\d+)", log).group(1),
             re.search(r"XMLRPC info provider on http://\S+:(\d+)", log).group(1),
         )
+    # only the ports this test held: one another process had could be free again by the
+    # time YADE binds (a second test run on the machine took 9000 and let it go)
     for prompt, xmlrpc in ports.values():
-        assert int(prompt) != HELD_PORTS[0] and int(xmlrpc) != HELD_PORTS[1], ports
+        assert int(prompt) not in held and int(xmlrpc) not in held, ports
     a, b = Y.parse(ok.parent), Y.parse(starved.parent)
     assert a.end_reason == "path_complete" and list(a.stages["converged"]) == [1]
     assert b.end_reason == "stage_not_reached" and list(b.stages["converged"]) == [0]
