@@ -244,7 +244,6 @@ def status_of(out, newton_sliding):
 @njit(cache=True)
 def solve(
     z,
-    out,
     kept_lu,
     kept_piv1,
     kept_status,
@@ -259,7 +258,8 @@ def solve(
     reuse_factor,
     problem,
 ):
-    """newton.solve from z (``out``: :func:`trial_state` there) with the kept factor
+    """newton.solve from z (the residual evaluated there first, in this call: the 17 arrays
+    of that evaluation are not handed back and forth) with the kept factor
     (``kept_lu``, ``kept_piv1``: its key's statuses ``kept_status``; ``have_factor``: the
     factor exists, ``key_valid``: the linear solver's key is of this problem, so equal
     statuses mean equal keys); ``problem``: the stage problem's fixed arrays and numbers
@@ -275,6 +275,7 @@ def solve(
         weights_dw, target, strain_control, volume0, p_scale, small, slid, kn, kt, mu,
         at_limit, n_free, r_min, eq_strain, strain_limit, cols, coef, rotations, trial_args,
     ) = problem  # fmt: skip
+    out = trial_state(z, *trial_args)
     history = np.empty(max_iterations + 2)
     count = 0
     it = 0

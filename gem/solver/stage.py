@@ -15,6 +15,7 @@ contact closes outside it, and the snap-through test.
 from __future__ import annotations
 
 import functools
+import math
 import time
 from dataclasses import dataclass, field, replace
 
@@ -24,6 +25,15 @@ from gem.solver import assembly, dense_newton, kinematics, line_search, modified
 from gem.solver import residual
 from gem.solver.linear import LinearSolver
 from gem.solver.settings import Settings
+
+SQRT3 = math.sqrt(3.0)  # a displacement's largest component × √3 bounds its length
+# how a compiled Newton loop's end is worded (as newton.solve words it), but the strain jump
+# (the problem's stop_reason) and the stalls (their numbers)
+END_WORDS = {
+    dense_newton.CONVERGED: "",
+    dense_newton.NON_FINITE: "non-finite residual",
+    dense_newton.SINGULAR: "singular stiffness",
+}
 
 
 @dataclass
@@ -140,8 +150,8 @@ class Workspace:
         """No pair outside the candidate list can be touching at displacements ``u``."""
         if self._u_built is None:
             return False
-        skin = (settings.candidate_margin - model.law.touch_tol) * model.radius.min()
-        moved = np.abs(u - self._u_built).max() * np.sqrt(3.0) if len(u) else 0.0
+        skin = (settings.candidate_margin - model.law.touch_tol) * model.r_min
+        moved = np.abs(u - self._u_built).max() * SQRT3 if len(u) else 0.0
         return bool(moved < 0.9 * skin)
 
     def set_frozen(self, frozen: np.ndarray) -> None:
@@ -156,7 +166,7 @@ class Workspace:
         self._candidates = pairs
 
     def pattern(self, pairs: np.ndarray) -> assembly.ReducedPattern:
-        if self._pairs is None or not np.array_equal(self._pairs, pairs):
+        if self._pairs is None or not (self._pairs is pairs or np.array_equal(self._pairs, pairs)):
             self._pattern = assembly.ReducedPattern(self.dofs, pairs)
             self._pairs = pairs
             self.patterns_built += 1
@@ -183,14 +193,16 @@ def pair_keys(pairs: np.ndarray, n: int) -> np.ndarray:
 def carry_history(old: Equilibrium, pairs: np.ndarray, n: int, sliding: bool = False):
     """Tangential force and normal of the new candidate list, from the old one by pair key
     (and, with ``sliding``, whether the pair slid at ``old``)."""
+    if old.pairs is pairs or (len(old.pairs) == len(pairs) and np.array_equal(old.pairs, pairs)):
+        # the same list (most stages): no search
+        ft, normal = old.ft.copy(), old.normal.copy()
+        if not sliding:
+            return ft, normal
+        if old.contacts is None:
+            return ft, normal, np.zeros(len(pairs), bool)
+        return ft, normal, old.contacts.sliding.copy()
     ft = np.zeros((len(pairs), 3))
     slid = np.zeros(len(pairs), bool)
-    if len(old.pairs) == len(pairs) and np.array_equal(old.pairs, pairs):
-        # the same list (most stages): no search
-        ft[:], normal = old.ft, old.normal.copy()
-        if sliding and old.contacts is not None:
-            slid[:] = old.contacts.sliding
-        return (ft, normal, slid) if sliding else (ft, normal)
     branch = old.pos[pairs[:, 1]] - old.pos[pairs[:, 0]]
     normal = branch / np.linalg.norm(branch, axis=1)[:, None]
     if len(old.pairs) and len(pairs):
@@ -214,9 +226,19 @@ def weights(model: Model, strain, small: bool):
     # as Python floats: the same IEEE products as numpy's, without its scalar overhead
     o0, o1, o2 = (1.0 - np.asarray(strain, float)).tolist()
     v = model.volume0
-    W = v * np.array([o1 * o2, o0 * o2, o0 * o1])
     dW = -v * np.array([[0.0, o2, o1], [o2, 0.0, o0], [o1, o0, 0.0]])
-    return W, dW
+    return _stress_weights(v, o0, o1, o2), dW
+
+
+def stress_weights(model: Model, strain, small: bool) -> np.ndarray:
+    """W_k of :func:`weights` alone."""
+    if small:
+        return np.full(3, model.volume0)
+    return _stress_weights(model.volume0, *(1.0 - np.asarray(strain, float)).tolist())
+
+
+def _stress_weights(v: float, o0: float, o1: float, o2: float) -> np.ndarray:
+    return v * np.array([o1 * o2, o0 * o2, o0 * o1])
 
 
 @dataclass
@@ -264,6 +286,7 @@ class StageProblem:
         self.strain_control = (
             np.zeros(3, bool) if strain_control is None else np.asarray(strain_control, bool)
         )
+        self._mixed = bool(self.strain_control.any())  # a strain-controlled axis
         self.target_strain = np.zeros(3) if target_strain is None else target_strain
         self.r_min = model.r_min
         # contacts of detached spheres carry nothing while they are detached: the sphere is
@@ -287,7 +310,11 @@ class StageProblem:
     def start(self) -> np.ndarray:
         """z at the last equilibrium (with a prescribed strain already at its target)."""
         z = np.zeros(self.dofs.size)
-        z[self.dofs.n_free :] = np.where(self.strain_control, self.target_strain, self.eq.strain)
+        z[self.dofs.n_free :] = (
+            np.where(self.strain_control, self.target_strain, self.eq.strain)
+            if self._mixed
+            else self.eq.strain
+        )
         return z
 
     def initial_guess(self) -> np.ndarray:
@@ -298,18 +325,15 @@ class StageProblem:
         load direction, nor under mixed control. Only Newton's path changes."""
         z = self.start()
         eq = self.eq
-        if (
-            eq.step is None
-            or eq.step_dofs is not self.dofs
-            or self.strain_control.any()
-            or eq.step_load is None
-        ):
+        if eq.step is None or eq.step_dofs is not self.dofs or self._mixed or eq.step_load is None:
             return z
         load, last = self.target - eq.target, eq.step_load
-        norms = np.linalg.norm(load) * np.linalg.norm(last)
-        if norms <= 0.0 or np.dot(load, last) < (1.0 - 1e-9) * norms:
+        # |x| as np.linalg.norm computes it for a vector (√(x·x)), without its overhead
+        along, squared = float(np.dot(load, last)), float(np.dot(last, last))
+        norms = math.sqrt(float(np.dot(load, load))) * math.sqrt(squared)
+        if norms <= 0.0 or along < (1.0 - 1e-9) * norms:
             return z
-        return z + (np.dot(load, last) / np.dot(last, last)) * eq.step
+        return z + (along / squared) * eq.step
 
     def _trial_args(self) -> tuple:
         """The arguments of the compiled residual after z (fixed for the problem)."""
@@ -476,13 +500,10 @@ class StageProblem:
         """newton.NewtonResult of a compiled loop's end, worded as newton.solve / relax."""
         state = self._state(z, out)
         r = float(history[-1])
-        words = {
-            dense_newton.CONVERGED: "",
-            dense_newton.NON_FINITE: "non-finite residual",
-            dense_newton.STRAIN_JUMP: self.stop_reason(z, state),
-            dense_newton.SINGULAR: "singular stiffness",
-        }
-        reason = words[code] if code in words else stall_message(code, r)
+        if code == dense_newton.STRAIN_JUMP:
+            reason = self.stop_reason(z, state)
+        else:
+            reason = END_WORDS[code] if code in END_WORDS else stall_message(code, r)
         converged = code == dense_newton.CONVERGED
         if not converged and settings.deadline is not None and time.monotonic() > settings.deadline:
             reason = "wall-clock limit"  # checked once the loop is back (a solve is short)
@@ -497,7 +518,6 @@ class StageProblem:
             return None
         t = time.perf_counter()
         z = np.array(z0, np.float64)
-        out = residual.trial_state(z, *self._trial_args())
         kept_status = self._key_status(linear.key) if settings.reuse_factor else None
         key_valid = kept_status is not None
         if not key_valid:
@@ -508,7 +528,6 @@ class StageProblem:
         (code, z, out, it, history, first, lu, piv1, status, have, valid, *counts) = (
             dense_newton.solve(
                 z,
-                out,
                 lu,
                 piv1,
                 kept_status,
@@ -848,12 +867,12 @@ def solve_stage(
         # the tangent's strain increment from eq (with a prescribed strain's jump, if any)
         step = res.first_step[nf:] if res.first_step is not None else np.zeros(3)
         predicted = z0[nf:] + step - eq.strain
-        jump = np.max(np.abs(st.strain - eq.strain - predicted))
+        jump = np.abs(st.strain - eq.strain - predicted).max()
         # scale: the tangent's prediction, floored by the secant estimate (relative stress
         # step × current strain) so that a step the tangent predicts as ~0 is not a "snap"
-        W0, _ = weights(model, eq.strain, settings.small)
-        secant = np.max(np.abs(target - eq.Q / W0)) / model.p_scale * np.max(np.abs(eq.strain))
-        jump_ratio = jump / max(np.max(np.abs(predicted)), secant, 1e-300)
+        W0 = stress_weights(model, eq.strain, settings.small)
+        secant = np.abs(target - eq.Q / W0).max() / model.p_scale * np.abs(eq.strain).max()
+        jump_ratio = jump / max(np.abs(predicted).max(), secant, 1e-300)
         if jump_ratio > settings.jump_factor and not relax:
             # the equilibrium found is not the continuation of the last one: a snap-through
             # (past a limit point under stress control), i.e. no quasi-static path to it
