@@ -369,3 +369,32 @@ def test_alone_runs_the_points_one_at_a_time_on_one_worker(cage):
         recs = sweep.run_points(points, client=client, alone=True)
     assert all(r["status"] == "ok" for r in recs)
     assert len({r["worker_pid"] for r in recs}) == 1
+
+
+def _worker_environment() -> dict:
+    return {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")}
+
+
+def test_workers_and_their_engines_start_without_the_malloc_trim_threshold(monkeypatch):
+    """dask starts its worker processes with MALLOC_TRIM_THRESHOLD_=65536, under which every
+    array of 128 kB or more is a fresh mmap (GEM on random141 ran 1.5–2× slower in such a
+    worker than from a shell). client_for's workers start with the environment of a shell
+    but for dask's one BLAS/OpenMP thread, the engines they start inherit it, and starting
+    them leaves the submitting process's environment as it was."""
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    with sweep.client_for(1, None) as client:
+        seen = client.run(_worker_environment)
+        child = client.run(
+            lambda: subprocess.run(
+                [
+                    sys.executable,
+                    "-c",
+                    "import os; print(os.environ.get('MALLOC_TRIM_THRESHOLD_'))",
+                ],
+                capture_output=True,
+                text=True,
+            ).stdout.strip()
+        )
+    assert list(seen.values()) == [{"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1"}]
+    assert list(child.values()) == ["None"]
+    assert "MALLOC_TRIM_THRESHOLD_" not in os.environ

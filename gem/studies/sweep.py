@@ -73,10 +73,12 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 SCHEDULER_ENV = "GEMWB_SCHEDULER"
+PRE_SPAWN = "distributed.nanny.pre-spawn-environ"  # what a worker process starts with
 # How wall_s is measured, part of the cache key so cached and fresh wall times in one table
 # are measured alike: "task" = gem.engines.run inside a warm worker (before this layer it
-# was a `gemwb run` subprocess, interpreter start-up included: those entries do not hit).
-TIMING = "task"
+# was a `gemwb run` subprocess, interpreter start-up included: those entries do not hit),
+# in a worker started without dask's malloc trim threshold (client_for)
+TIMING = "task, no malloc trim"
 # stage columns a summary carries (enough for errors at equal σz, first slip and peak)
 KEEP = [
     "stage",
@@ -316,15 +318,23 @@ def client_for(workers: int | None = None, scheduler: str | None = None):
         finally:
             client.close()
         return
+    import dask
+
     n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(
-        n_workers=n,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=":0",  # a free port: never collides with another cluster's 8787
-        memory_limit=0,  # engines size their own memory; no worker is paused or killed
-        silence_logs=logging.ERROR,
-    )
+    # The workers start without dask's MALLOC_TRIM_THRESHOLD_ (its default hands freed memory
+    # back to the system at once, for the memory limits a worker here does not have): with
+    # it every array of 128 kB and more is a fresh mmap, and GEM's random141 ran 1.5–2x
+    # slower in a worker than from a shell (decisions §22). The engines' processes inherit
+    # the workers' environment, so every engine runs as it would from a shell.
+    with dask.config.set({f"{PRE_SPAWN}.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=":0",  # a free port: never collides with another cluster's 8787
+            memory_limit=0,  # engines size their own memory; no worker is paused or killed
+            silence_logs=logging.ERROR,
+        )
     client = Client(cluster)
     try:
         yield client
