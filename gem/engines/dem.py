@@ -192,8 +192,9 @@ def assemble(scene, raw: RawRun, packing, slip_eps: float) -> tuple[dict, dict, 
     c_stage = c["stage"].to_numpy(int)
     c_order = np.argsort(c_stage, kind="stable")
     c_order = c_order[np.isin(c_stage[c_order], stage)]
-    c_lo = np.searchsorted(c_stage[c_order], stage, "left")
-    c_hi = np.searchsorted(c_stage[c_order], stage, "right")
+    c_sorted = c_stage[c_order]
+    c_lo = np.searchsorted(c_sorted, stage, "left")
+    c_hi = np.searchsorted(c_sorted, stage, "right")
     ids = c[["id1", "id2"]].to_numpy(int)[c_order]
     force = c[["fx", "fy", "fz"]].to_numpy(float)[c_order]
     normal = c[["nx", "ny", "nz"]].to_numpy(float)[c_order]
@@ -201,8 +202,9 @@ def assemble(scene, raw: RawRun, packing, slip_eps: float) -> tuple[dict, dict, 
     ps = raw.positions
     p_stage = ps["stage"].to_numpy(int)
     p_order = np.lexsort((ps["id"].to_numpy(int), p_stage))
-    p_lo = np.searchsorted(p_stage[p_order], stage, "left")
-    p_hi = np.searchsorted(p_stage[p_order], stage, "right")
+    p_sorted = p_stage[p_order]
+    p_lo = np.searchsorted(p_sorted, stage, "left")
+    p_hi = np.searchsorted(p_sorted, stage, "right")
     xyz_all = ps[["x", "y", "z"]].to_numpy(float)[p_order]
     branch, volumes = [], []
     for s_, a, b, pa, pb in zip(stage, c_lo, c_hi, p_lo, p_hi):

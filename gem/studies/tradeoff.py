@@ -104,8 +104,8 @@ def sweeps(scene, engines) -> list[Setting]:
                     out.append(Setting("gem", knob, value, coarse + loose + turned))
         for e in [e for e in engines if e != "gem"]:
             key, values = COARSE_CONVERGENCE[e]
+            knob = f"increment, iso_increment, {key}"
             for tol in values if key in scene.data[e] else ():
-                knob = f"increment, iso_increment, {key}"
                 loose = coarse + (f"{e}.{key}={tol!r}",)
                 out.append(Setting(e, knob, f"×{f:g}, ×{f:g}, {tol:g}", loose))
     for e in [e for e in engines if e != "gem"]:
@@ -136,7 +136,10 @@ PATH_TOLERANCES = (0.0, 0.02, 0.005, 0.002, 0.0005)
 # ended before GEM's trade did (random141 at ×64 / ×128: GEM 1.8e-4 / 1.7e-4, LIGGGHTS
 # 1.1e-3 / 1.8e-3, YADE 1.6e-3 / 3.1e-3; decisions §21)
 COARSE_FACTORS = (4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
-COARSE_PATH_TOLERANCES = (0.0, 0.02, 0.01, 0.005)  # GEM at the coarse increments
+# GEM at the coarse increments. 0.04: between whole stages and 0.02 the sweep had no setting,
+# and on fcc14 μσ = +1 at ×32 that gap held GEM's cheapest run at error <= 1e-3 (whole
+# stages 7.7e-3, 0.04 8.4e-4 in 12.0 ms, 0.02 3.5e-4 in 15.3 ms; decisions §22)
+COARSE_PATH_TOLERANCES = (0.0, 0.04, 0.02, 0.01, 0.005)
 # each engine's convergence test at the coarse increments: the two loosest values swept at
 # the scene's increments (GEM's Newton tolerance, the DEM engines' unbalanced-force ratio)
 COARSE_CONVERGENCE = {
