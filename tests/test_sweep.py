@@ -398,3 +398,45 @@ def test_workers_and_their_engines_start_without_the_malloc_trim_threshold(monke
     assert list(seen.values()) == [{"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1"}]
     assert list(child.values()) == ["None"]
     assert "MALLOC_TRIM_THRESHOLD_" not in os.environ
+
+
+class _Node:
+    pass
+
+
+def _garbage_cycle():
+    """Two objects that refer to each other and nothing else: freed only by the collector.
+    Returns a weak reference to one of them."""
+    import weakref
+
+    a, b = _Node(), _Node()
+    a.other, b.other = b, a
+    return weakref.ref(a)
+
+
+def test_a_point_is_timed_after_earlier_garbage_is_collected(cage, monkeypatch):
+    """Garbage left by earlier work (a reference cycle, with the collector switched off) is
+    gone when a point's first timed run starts: a point pays for its own memory, not for
+    the task before it (a LIGGGHTS cell's left-overs doubled the next GEM cells' times).
+    Its repeats follow one another as they did (garbage made between them stays)."""
+    import gc
+
+    from gem import engines
+
+    real, seen, ref = engines.run, [], [_garbage_cycle()]
+
+    def timed_run(*args, **kwargs):
+        seen.append(ref[0]() is None)
+        ref[0] = _garbage_cycle()  # made by this run: not collected before the next repeat
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(engines, "run", timed_run)
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        rec = sweep.run_point(sweep.Point(str(cage), (), "gem", None, repeats=3))
+    finally:
+        if enabled:
+            gc.enable()
+    assert rec["status"] == "ok" and rec["repeats"] == 3
+    assert seen == [True, False, False]

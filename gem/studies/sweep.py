@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import gc
 import hashlib
 import itertools
 import json
@@ -77,8 +78,9 @@ PRE_SPAWN = "distributed.nanny.pre-spawn-environ"  # what a worker process start
 # How wall_s is measured, part of the cache key so cached and fresh wall times in one table
 # are measured alike: "task" = gem.engines.run inside a warm worker (before this layer it
 # was a `gemwb run` subprocess, interpreter start-up included: those entries do not hit),
-# in a worker started without dask's malloc trim threshold (client_for)
-TIMING = "task, no malloc trim"
+# in a worker started without dask's malloc trim threshold (client_for), each point after a
+# garbage collection (run_point)
+TIMING = "task, no malloc trim, collected"
 # stage columns a summary carries (enough for errors at equal σz, first slip and peak)
 KEEP = [
     "stage",
@@ -273,6 +275,11 @@ def run_point(point: Point, cache_dir: str | None = None, inspect=None) -> dict:
         if run_dir is not None:
             remove_stale_siblings(run_dir)
         rec = None
+        # the garbage of the tasks before this one is collected before its clock starts, so
+        # that a point pays for its own memory only: a LIGGGHTS cell's left-over cycles
+        # doubled the next GEM cells' times (random141: 35-47 ms, 16-20 ms after a
+        # collection; decisions §22). Once per point: a full collection is ~0.1 s here
+        gc.collect()
         for _ in range(max(1, point.repeats)):
             with tempfile.TemporaryDirectory(prefix="gem-point-") as tmp:
                 target = run_dir if run_dir is not None else Path(tmp) / "run"
