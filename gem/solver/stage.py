@@ -166,7 +166,7 @@ class Workspace:
         self._candidates = pairs
 
     def pattern(self, pairs: np.ndarray) -> assembly.ReducedPattern:
-        if self._pairs is None or not (self._pairs is pairs or np.array_equal(self._pairs, pairs)):
+        if self._pairs is None or not same_pairs(self._pairs, pairs):
             self._pattern = assembly.ReducedPattern(self.dofs, pairs)
             self._pairs = pairs
             self.patterns_built += 1
@@ -190,10 +190,15 @@ def pair_keys(pairs: np.ndarray, n: int) -> np.ndarray:
     return pairs[:, 0].astype(np.int64) * n + pairs[:, 1]
 
 
+def same_pairs(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two candidate lists are the same (most stages keep the list object itself)."""
+    return a is b or (len(a) == len(b) and np.array_equal(a, b))
+
+
 def carry_history(old: Equilibrium, pairs: np.ndarray, n: int, sliding: bool = False):
     """Tangential force and normal of the new candidate list, from the old one by pair key
     (and, with ``sliding``, whether the pair slid at ``old``)."""
-    if old.pairs is pairs or (len(old.pairs) == len(pairs) and np.array_equal(old.pairs, pairs)):
+    if same_pairs(old.pairs, pairs):
         # the same list (most stages): no search
         ft, normal = old.ft.copy(), old.normal.copy()
         if not sliding:
@@ -226,19 +231,9 @@ def weights(model: Model, strain, small: bool):
     # as Python floats: the same IEEE products as numpy's, without its scalar overhead
     o0, o1, o2 = (1.0 - np.asarray(strain, float)).tolist()
     v = model.volume0
+    W = v * np.array([o1 * o2, o0 * o2, o0 * o1])
     dW = -v * np.array([[0.0, o2, o1], [o2, 0.0, o0], [o1, o0, 0.0]])
-    return _stress_weights(v, o0, o1, o2), dW
-
-
-def stress_weights(model: Model, strain, small: bool) -> np.ndarray:
-    """W_k of :func:`weights` alone."""
-    if small:
-        return np.full(3, model.volume0)
-    return _stress_weights(model.volume0, *(1.0 - np.asarray(strain, float)).tolist())
-
-
-def _stress_weights(v: float, o0: float, o1: float, o2: float) -> np.ndarray:
-    return v * np.array([o1 * o2, o0 * o2, o0 * o1])
+    return W, dW
 
 
 @dataclass
@@ -870,7 +865,7 @@ def solve_stage(
         jump = np.abs(st.strain - eq.strain - predicted).max()
         # scale: the tangent's prediction, floored by the secant estimate (relative stress
         # step × current strain) so that a step the tangent predicts as ~0 is not a "snap"
-        W0 = stress_weights(model, eq.strain, settings.small)
+        W0, _ = weights(model, eq.strain, settings.small)
         secant = np.abs(target - eq.Q / W0).max() / model.p_scale * np.abs(eq.strain).max()
         jump_ratio = jump / max(np.abs(predicted).max(), secant, 1e-300)
         if jump_ratio > settings.jump_factor and not relax:

@@ -328,11 +328,12 @@ def client_for(workers: int | None = None, scheduler: str | None = None):
     import dask
 
     n = workers or os.cpu_count() or 1
-    # The workers start without dask's MALLOC_TRIM_THRESHOLD_ (its default hands freed memory
-    # back to the system at once, for the memory limits a worker here does not have): with
-    # it every array of 128 kB and more is a fresh mmap, and GEM's random141 ran 1.5–2x
-    # slower in a worker than from a shell (decisions §22). The engines' processes inherit
-    # the workers' environment, so every engine runs as it would from a shell.
+    # The workers start without dask's MALLOC_TRIM_THRESHOLD_ (set for worker memory limits,
+    # which these workers do not have). Setting it freezes glibc's mmap threshold at 128 kB,
+    # so every array that large is a fresh mmap: GEM's random141 ran 1.5–2x slower in a
+    # worker than from a shell (decisions §22). The engines' processes inherit the workers'
+    # environment, so every engine runs as from a shell. (A cluster given by ``scheduler``
+    # is the user's: its workers keep the environment they were started with.)
     with dask.config.set({f"{PRE_SPAWN}.MALLOC_TRIM_THRESHOLD_": None}):
         cluster = LocalCluster(
             n_workers=n,
