@@ -13,8 +13,8 @@ setup: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml
 	@test -x $(PY) || python3 -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	bash .ci/retry $(PY) -m pip install -q --retries 10 --upgrade pip
+	bash .ci/retry $(PY) -m pip install -q --retries 10 --resume-retries 10 -e '.[test]'
 	@touch $@
 
 test: setup lint
