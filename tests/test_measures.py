@@ -91,3 +91,21 @@ def test_slip_test_threshold():
 
 def test_spring_energy():
     assert_allclose(m.spring_energy([2.0], [1.0], kn=4.0, kt=2.0), 4 / 8 + 1 / 4)
+
+
+def test_spring_energies_of_a_path_are_each_stages_energy():
+    """Stages of 0, 1, 9 and 300 contacts at once: each value is spring_energy of its own rows
+    to the bit (np.sum's pairwise order in the compiled loop), and the one-contact stage is
+    the hand value fn²/(2kn) + ft²/(2kt) = 4/8 + 1/4; without tangential springs (kt = 0)
+    only the normal part counts."""
+    rng = np.random.default_rng(3)
+    lengths = np.array([0, 1, 9, 300])
+    fn, ft = rng.uniform(0, 5, lengths.sum()), rng.uniform(0, 2, lengths.sum())
+    fn[0], ft[0] = 2.0, 1.0
+    ends = np.cumsum(lengths)
+    for kt in (2.0, 0.0):
+        got = m.spring_energies(fn, ft, ends, 4.0, kt)
+        each = [m.spring_energy(fn[a:b], ft[a:b], 4.0, kt) for a, b in zip(ends - lengths, ends)]
+        assert got.tolist() == each
+        assert got[0] == 0.0
+        assert got[1] == 4 / 8 + (1 / 4 if kt else 0.0)

@@ -23,7 +23,7 @@ from gem.core.packing import read_packing
 from gem.core.scene import load_scene
 from gem.engines.gem import solver_model, solver_settings, solver_targets
 from gem.solver import assembly, kinematics, newton
-from gem.solver.kinematics import pairwise_sum
+from gem.core.summation import pairwise_sum
 from gem.solver.linear import LinearSolver
 from gem.solver.path import make_workspace, run_path
 from gem.solver.residual import max_abs

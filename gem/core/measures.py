@@ -9,7 +9,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from scipy.spatial import ConvexHull
+
+from gem.core.summation import pairwise_sum
 
 SLIP_EPS = 1e-9
 
@@ -115,7 +118,21 @@ def is_sliding(fn, ft, friction_deg: float, eps: float = SLIP_EPS):
 
 def spring_energy(fn, ft, kn: float, kt: float) -> float:
     """Elastic energy stored in linear springs: Σ fn²/(2kn) + ft²/(2kt)."""
-    e = float(np.sum(np.square(fn)) / (2.0 * kn))
-    if kt > 0:
-        e += float(np.sum(np.square(ft)) / (2.0 * kt))
-    return e
+    fn, ft = np.asarray(fn, float).ravel(), np.asarray(ft, float).ravel()
+    return float(spring_energies(fn, ft, np.array([len(fn)]), float(kn), float(kt))[0])
+
+
+@njit(cache=True)
+def spring_energies(fn, ft, ends, kn, kt):
+    """:func:`spring_energy` of each stage of a path at once: rows ends[k−1]:ends[k] of fn
+    and ft (|ft| per contact) are stage k's; each sum rounds as np.sum does. Compiled, as
+    one call: the stored energy was 600 numpy calls on random141's path."""
+    out = np.empty(ends.shape[0])
+    start = 0
+    for k in range(ends.shape[0]):
+        e = pairwise_sum(np.square(fn[start : ends[k]])) / (2.0 * kn)
+        if kt > 0:
+            e += pairwise_sum(np.square(ft[start : ends[k]])) / (2.0 * kt)
+        out[k] = e
+        start = ends[k]
+    return out

@@ -172,14 +172,6 @@ def contact_columns(
     )
 
 
-def sliding_keys(contacts) -> set:
-    """(id1, id2) of the sliding contacts of a contact table or :func:`contact_columns` dict."""
-    s = np.asarray(contacts["sliding"]) == 1
-    return set(
-        zip(np.asarray(contacts["id1"])[s].tolist(), np.asarray(contacts["id2"])[s].tolist())
-    )
-
-
 def path_records(
     stage,
     lengths,
@@ -215,19 +207,39 @@ def path_records(
         friction_deg,
         eps,
     )
-    loaded = table["fn"] > 0
     ends = np.cumsum(lengths)
-    per_stage: dict[str, list] = {k: [] for k in ("sigma", "n_contacts", "n_sliding")}
-    per_stage["n_slip_onsets"] = []
-    previous: set = set()
-    for a, b, volume in zip(ends - lengths, ends, volumes):
-        now = sliding_keys({k: table[k][a:b] for k in ("sliding", "id1", "id2")})
-        per_stage["sigma"].append(measures.love_weber_stress(force[a:b], branch[a:b], volume))
-        per_stage["n_contacts"].append(int(loaded[a:b].sum()))
-        per_stage["n_sliding"].append(len(now))
-        per_stage["n_slip_onsets"].append(len(now - previous))
-        previous = now
+    n_stages = len(lengths)
+    row_stage = np.repeat(np.arange(n_stages), lengths)  # each row's place in the path
+    per_stage = {
+        "sigma": [
+            measures.love_weber_stress(force[a:b], branch[a:b], volume)
+            for a, b, volume in zip(ends - lengths, ends, volumes)
+        ],
+        "n_contacts": np.bincount(row_stage[table["fn"] > 0], minlength=n_stages).tolist(),
+    }
+    per_stage["n_sliding"], per_stage["n_slip_onsets"] = slip_counts(table, row_stage, n_stages)
     return table, per_stage
+
+
+def slip_counts(table, row_stage, n_stages: int) -> tuple[list, list]:
+    """Per stage of a path's contacts table (``row_stage``: each row's stage, 0 … n_stages
+    − 1, in order): the sliding contacts, and those of them that did not slide at the stage
+    before (the first stage: against none). A contact is its (id1, id2); all stages at once,
+    by looking each sliding row's key up among the stage before's."""
+    sliding = np.asarray(table["sliding"]) == 1
+    id1, id2 = np.asarray(table["id1"])[sliding], np.asarray(table["id2"])[sliding]
+    stage = row_stage[sliding]
+    n_ids = int(max(id1.max(initial=0), id2.max(initial=0))) + 1
+    per_stage = n_ids * n_ids
+    # (stage, contact) as one integer, each once (sorted)
+    known = np.unique(stage * per_stage + id1 * n_ids + id2)
+    before = known - per_stage  # the same contact a stage earlier
+    at = np.minimum(np.searchsorted(known, before), max(len(known) - 1, 0))
+    slid_before = known[at] == before if len(known) else np.zeros(0, bool)
+    stage = known // per_stage
+    counts = np.bincount(stage, minlength=n_stages)
+    onsets = np.bincount(stage[~slid_before], minlength=n_stages)
+    return counts.tolist(), onsets.tolist()
 
 
 def stage_columns(

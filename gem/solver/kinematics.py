@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from gem.core.summation import pairwise_sum
+
 
 @dataclass
 class ContactLaw:
@@ -125,75 +127,77 @@ def _contact_law(
     D = np.zeros((m, 3, 3))
     geo = np.zeros(m)
     n = np.empty(3)
-    du = np.empty(3)
-    l0 = np.empty(3)
-    dd = np.empty(3)
     fr = np.empty(3)
     that = np.empty(3)
+    # components as scalars, not rows as array views: a view costs a reference count
+    # each, and there were eight per contact (random141: the law 38 → 30 µs a call)
     for c in range(m):
         a, b = pairs[c, 0], pairs[c, 1]
         rsum = radius[a] + radius[b]
-        for i in range(3):
-            l0[i] = ref_pos[b, i] - ref_pos[a, i]
-            du[i] = u[b, i] - u[a, i]
-        dist0 = np.sqrt(l0[0] * l0[0] + l0[1] * l0[1] + l0[2] * l0[2])
+        l0x, l0y, l0z = (
+            ref_pos[b, 0] - ref_pos[a, 0],
+            ref_pos[b, 1] - ref_pos[a, 1],
+            ref_pos[b, 2] - ref_pos[a, 2],
+        )
+        dux, duy, duz = u[b, 0] - u[a, 0], u[b, 1] - u[a, 1], u[b, 2] - u[a, 2]
+        dist0 = np.sqrt(l0x * l0x + l0y * l0y + l0z * l0z)
         if small:
-            for i in range(3):
-                branch[c, i] = l0[i]
-                n[i] = l0[i] / dist0
-            overlap[c] = (rsum - dist0) - _dot(n, du)
+            branch[c, 0], branch[c, 1], branch[c, 2] = l0x, l0y, l0z
+            n[0], n[1], n[2] = l0x / dist0, l0y / dist0, l0z / dist0
+            overlap[c] = (rsum - dist0) - _dot3(n[0], n[1], n[2], dux, duy, duz)
             dist[c] = rsum - overlap[c]
         else:
-            for i in range(3):
-                branch[c, i] = l0[i] + du[i]
-            bl = branch[c]
-            dist[c] = np.sqrt(bl[0] * bl[0] + bl[1] * bl[1] + bl[2] * bl[2])
-            for i in range(3):
-                n[i] = bl[i] / dist[c]
+            bx, by, bz = l0x + dux, l0y + duy, l0z + duz
+            branch[c, 0], branch[c, 1], branch[c, 2] = bx, by, bz
+            dist[c] = np.sqrt(bx * bx + by * by + bz * bz)
+            n[0], n[1], n[2] = bx / dist[c], by / dist[c], bz / dist[c]
             # |l0 + du| − |l0| without cancellation: (2 l0·du + |du|²)/(|l| + |l0|)
-            l0du = _dot(l0, du)
-            dudu = _dot(du, du)
+            l0du = _dot3(l0x, l0y, l0z, dux, duy, duz)
+            dudu = _dot3(dux, duy, duz, dux, duy, duz)
             overlap[c] = (rsum - dist0) - (2.0 * l0du + dudu) / (dist[c] + dist0)
-        normal[c] = n
+        nx, ny, nz = n[0], n[1], n[2]
+        normal[c, 0], normal[c, 1], normal[c, 2] = nx, ny, nz
         active[c] = overlap[c] >= -touch_tol * rsum
         if not active[c]:
             continue  # open: no force, no stiffness (D, geo, ft stay 0)
         fn[c] = kn * max(overlap[c], 0.0)
 
         # relative displacement of the contact points, Δd = Δx_B − Δx_A + n × (Θ_A + Θ_B)
-        for i in range(3):
-            dd[i] = disp[b, i] - disp[a, i]
+        ddx, ddy, ddz = disp[b, 0] - disp[a, 0], disp[b, 1] - disp[a, 1], disp[b, 2] - disp[a, 2]
+        tax, tay, taz = theta[a, 0], theta[a, 1], theta[a, 2]
+        tbx, tby, tbz = theta[b, 0], theta[b, 1], theta[b, 2]
         if rotations:
-            ta, tb = theta[a], theta[b]
-            dd[0] = dd[0] + (n[1] * ta[2] - n[2] * ta[1]) + (n[1] * tb[2] - n[2] * tb[1])
-            dd[1] = dd[1] + (n[2] * ta[0] - n[0] * ta[2]) + (n[2] * tb[0] - n[0] * tb[2])
-            dd[2] = dd[2] + (n[0] * ta[1] - n[1] * ta[0]) + (n[0] * tb[1] - n[1] * tb[0])
-        ndd = _dot(n, dd)
+            ddx = ddx + (ny * taz - nz * tay) + (ny * tbz - nz * tby)
+            ddy = ddy + (nz * tax - nx * taz) + (nz * tbx - nx * tbz)
+            ddz = ddz + (nx * tay - ny * tax) + (nx * tby - ny * tbx)
+        ndd = _dot3(nx, ny, nz, ddx, ddy, ddz)
 
         # the old tangential force carried with the contact frame
-        for i in range(3):
-            fr[i] = ft_old[c, i]
+        fr[0], fr[1], fr[2] = ft_old[c, 0], ft_old[c, 1], ft_old[c, 2]
         if not small:
-            _rotate_to(fr, n_old[c], n)
+            _rotate_between(fr, n_old[c, 0], n_old[c, 1], n_old[c, 2], nx, ny, nz)
             if rotations:
                 # twist of the contact frame about n by the mean spin of the two spheres
-                ta, tb = theta[a], theta[b]
-                spin = 0.5 * (_dot(ta, n) / radius[a] + _dot(tb, n) / radius[b])
-                _rotate_about(fr, n, spin)
-            nfr = _dot(n, fr)
-            for i in range(3):
-                fr[i] = fr[i] - n[i] * nfr
+                spin = 0.5 * (
+                    _dot3(tax, tay, taz, nx, ny, nz) / radius[a]
+                    + _dot3(tbx, tby, tbz, nx, ny, nz) / radius[b]
+                )
+                _rodrigues(fr, nx, ny, nz, np.cos(spin), np.sin(spin))
+            nfr = _dot3(nx, ny, nz, fr[0], fr[1], fr[2])
+            fr[0], fr[1], fr[2] = fr[0] - nx * nfr, fr[1] - ny * nfr, fr[2] - nz * nfr
 
         # elastic predictor Δft = −kt Δd_t, then the Coulomb corrector |ft| ≤ μ fn
-        for i in range(3):
-            ft_trial[c, i] = fr[i] - kt * (dd[i] - n[i] * ndd)
-        tr = ft_trial[c]
-        trial_norm = np.sqrt(tr[0] * tr[0] + tr[1] * tr[1] + tr[2] * tr[2])
+        trx, try_, trz = (
+            fr[0] - kt * (ddx - nx * ndd),
+            fr[1] - kt * (ddy - ny * ndd),
+            fr[2] - kt * (ddz - nz * ndd),
+        )
+        ft_trial[c, 0], ft_trial[c, 1], ft_trial[c, 2] = trx, try_, trz
+        trial_norm = np.sqrt(trx * trx + try_ * try_ + trz * trz)
         limit = mu * fn[c]
         slides = trial_norm > limit
         scale = limit / trial_norm if slides and trial_norm > 0 else 1.0
-        for i in range(3):
-            ft[c, i] = tr[i] * scale
+        ft[c, 0], ft[c, 1], ft[c, 2] = trx * scale, try_ * scale, trz * scale
         if slides and kt > 0:
             slip[c] = (trial_norm - limit) / kt
 
@@ -203,16 +207,16 @@ def _contact_law(
         # consistent tangent would drop kt and leave rotations without stiffness on the
         # very first iteration from the stress-free state. Use the sticking tangent there:
         # only Newton's path changes, the residual (and so the equilibrium) stays exact.
-        Dc = D[c]
         if slides and fn[c] > 0:
             sliding[c] = True
             ratio = limit / trial_norm if trial_norm > 0 else 0.0
-            for i in range(3):
-                that[i] = tr[i] / trial_norm if trial_norm > 0 else 0.0
+            that[0] = trx / trial_norm if trial_norm > 0 else 0.0
+            that[1] = try_ / trial_norm if trial_norm > 0 else 0.0
+            that[2] = trz / trial_norm if trial_norm > 0 else 0.0
             for i in range(3):
                 for j in range(3):
                     P = (1.0 if i == j else 0.0) - n[i] * n[j]
-                    Dc[i, j] = (
+                    D[c, i, j] = (
                         kn * n[i] * n[j]
                         + mu * kn * that[i] * n[j]
                         + kt * ratio * (P - that[i] * that[j])
@@ -221,7 +225,7 @@ def _contact_law(
             for i in range(3):
                 for j in range(3):
                     P = (1.0 if i == j else 0.0) - n[i] * n[j]
-                    Dc[i, j] = kn * n[i] * n[j] + kt * P
+                    D[c, i, j] = kn * n[i] * n[j] + kt * P
         if not small:
             geo[c] = fn[c] / dist[c]  # rotating-normal stiffness (none in small geometry)
     return normal, branch, dist, overlap, active, fn, ft, ft_trial, sliding, slip, D, geo
@@ -242,10 +246,16 @@ def _rotate_to(v, a, b):
     """In place: rotate v by the smallest rotation taking unit a onto unit b — how a DEM
     code carries the tangential force with a rotating contact frame (for a ⟂ v it keeps
     |v| and makes v ⟂ b)."""
-    x0, x1, x2 = a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+    _rotate_between(v, a[0], a[1], a[2], b[0], b[1], b[2])
+
+
+@njit(cache=True, inline="always")
+def _rotate_between(v, a0, a1, a2, b0, b1, b2):
+    """:func:`_rotate_to` with a and b given by their components."""
+    x0, x1, x2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
     s = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
     if s > 1e-300:
-        c = _dot(a, b)
+        c = _dot3(a0, a1, a2, b0, b1, b2)
         _rodrigues(v, x0 / s, x1 / s, x2 / s, c, s)
 
 
@@ -273,34 +283,13 @@ def _dot(a, b):
     plain left-to-right sum their last-bit differences change which of them slide first
     (make verify: slip groups and strains of fcc14 beyond the round-off tolerances).
     Norms stay left to right, as np.linalg.norm sums them."""
-    return (a[0] * b[0] + a[2] * b[2]) + a[1] * b[1]
+    return _dot3(a[0], a[1], a[2], b[0], b[1], b[2])
 
 
-@njit(cache=True)
-def pairwise_sum(a):
-    """np.sum of a contiguous float64 array, summed in numpy's pairwise order (blocks of
-    128, eight accumulators), so that a mean rounds as np.mean does."""
-    n = a.shape[0]
-    if n < 8:
-        res = 0.0
-        for i in range(n):
-            res += a[i]
-        return res
-    if n <= 128:
-        r = a[:8].copy()
-        i = 8
-        while i < n - (n % 8):
-            for j in range(8):
-                r[j] += a[i + j]
-            i += 8
-        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
-        while i < n:
-            res += a[i]
-            i += 1
-        return res
-    n2 = n // 2
-    n2 -= n2 % 8
-    return pairwise_sum(a[:n2]) + pairwise_sum(a[n2:])
+@njit(cache=True, inline="always")
+def _dot3(a0, a1, a2, b0, b1, b2):
+    """:func:`_dot` of two 3-vectors given by their components."""
+    return (a0 * b0 + a2 * b2) + a1 * b1
 
 
 @njit(cache=True)

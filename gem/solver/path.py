@@ -96,25 +96,27 @@ def make_workspace(model: Model, settings: Settings, frozen: np.ndarray) -> Work
     return ws
 
 
-def _per_sphere(model: Model, pairs: np.ndarray) -> np.ndarray:
-    """(N,) number of the given pairs each sphere is in (bincount: np.add.at is ~10x slower)."""
-    return np.bincount(pairs.ravel(), minlength=model.n).astype(int, copy=False)
+def _per_sphere(model: Model, pairs: np.ndarray, chosen: np.ndarray) -> np.ndarray:
+    """(N,) number of the chosen pairs (a mask) each sphere is in (bincount: np.add.at is ~10x
+    slower; rows taken by index: a mask on (m, 2) costs twice as much)."""
+    rows = pairs.take(np.flatnonzero(chosen), axis=0)
+    return np.bincount(rows.ravel(), minlength=model.n).astype(int, copy=False)
 
 
 def loaded_contacts(model: Model, pairs: np.ndarray, contacts) -> np.ndarray:
     """(N,) number of load-carrying contacts (fn > 0) of every sphere."""
-    return _per_sphere(model, pairs[contacts.fn > 0])
+    return _per_sphere(model, pairs, contacts.fn > 0)
 
 
 def overlapping_contacts(model: Model, pairs: np.ndarray, contacts) -> np.ndarray:
     """(N,) number of contacts with positive overlap per sphere (geometry only: also those of
     detached spheres, whose contacts carry nothing while they are detached)."""
-    return _per_sphere(model, pairs[contacts.overlap > 0])
+    return _per_sphere(model, pairs, contacts.overlap > 0)
 
 
 def touching_contacts(model: Model, pairs: np.ndarray, contacts) -> np.ndarray:
     """(N,) number of touching or overlapping contacts (they carry stiffness) per sphere."""
-    return _per_sphere(model, pairs[contacts.active])
+    return _per_sphere(model, pairs, contacts.active)
 
 
 @dataclass
