@@ -400,6 +400,25 @@ def test_workers_and_their_engines_start_without_the_malloc_trim_threshold(monke
     assert "MALLOC_TRIM_THRESHOLD_" not in os.environ
 
 
+def _worker_settings():
+    import dask
+
+    keys = ("worker.profile.enabled", "admin.tick.interval", "admin.system-monitor.interval")
+    return [dask.config.get(f"distributed.{k}") for k in keys]
+
+
+def test_workers_run_without_the_profiler_and_with_a_quiet_event_loop():
+    """A dask worker samples its task thread's stack every 10 ms for the dashboard (holding
+    the GIL) and wakes its event loop every 20 ms; a Python-heavy GEM cell paid for it
+    (random141's shipped path: 671 ms against 482 ms in one process). client_for's workers
+    have no profiler and tick every second; the submitting process keeps dask's defaults."""
+    before = _worker_settings()
+    with sweep.client_for(1, None) as client:
+        seen = client.run(_worker_settings)
+    assert list(seen.values()) == [[False, "1s", "5s"]]
+    assert _worker_settings() == before
+
+
 class _Node:
     pass
 

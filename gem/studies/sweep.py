@@ -75,12 +75,30 @@ from pathlib import Path
 
 SCHEDULER_ENV = "GEMWB_SCHEDULER"
 PRE_SPAWN = "distributed.nanny.pre-spawn-environ"  # what a worker process starts with
+# How client_for's workers differ from dask's defaults, so that a task runs as from a shell
+# (decisions §22, §23):
+# - no MALLOC_TRIM_THRESHOLD_ (dask sets it for worker memory limits, which these workers do
+#   not have): it freezes glibc's mmap threshold at 128 kB, so every array that large is a
+#   fresh mmap, and GEM's random141 ran 1.5–2x slower in a worker than from a shell. The
+#   engines' processes inherit the workers' environment;
+# - no statistical profiler (for the dashboard: it walks the task thread's stack every
+#   10 ms, holding the GIL) and the event loop's ticks and monitors at 1–5 s instead of
+#   20–500 ms. A Python-heavy task pays for both: GEM's shipped random141 path, median of 9,
+#   671 ms in a default worker, 554 ms without the profiler, 500 ms with both, 482 ms in
+#   one process.
+WORKER_CONFIG = {
+    f"{PRE_SPAWN}.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "5s",
+}
 # How wall_s is measured, part of the cache key so cached and fresh wall times in one table
 # are measured alike: "task" = gem.engines.run inside a warm worker (before this layer it
 # was a `gemwb run` subprocess, interpreter start-up included: those entries do not hit),
-# in a worker started without dask's malloc trim threshold (client_for), each point after a
-# garbage collection (run_point)
-TIMING = "task, no malloc trim, collected"
+# in a worker started without dask's malloc trim threshold and profiler (client_for), each
+# point after a garbage collection (run_point)
+TIMING = "task, no malloc trim, collected, no worker profiler"
 # stage columns a summary carries (enough for errors at equal σz, first slip and peak)
 KEEP = [
     "stage",
@@ -328,13 +346,8 @@ def client_for(workers: int | None = None, scheduler: str | None = None):
     import dask
 
     n = workers or os.cpu_count() or 1
-    # The workers start without dask's MALLOC_TRIM_THRESHOLD_ (set for worker memory limits,
-    # which these workers do not have). Setting it freezes glibc's mmap threshold at 128 kB,
-    # so every array that large is a fresh mmap: GEM's random141 ran 1.5–2x slower in a
-    # worker than from a shell (decisions §22). The engines' processes inherit the workers'
-    # environment, so every engine runs as from a shell. (A cluster given by ``scheduler``
-    # is the user's: its workers keep the environment they were started with.)
-    with dask.config.set({f"{PRE_SPAWN}.MALLOC_TRIM_THRESHOLD_": None}):
+    # (A cluster given by ``scheduler`` is the user's: its workers keep their own settings.)
+    with dask.config.set(WORKER_CONFIG):
         cluster = LocalCluster(
             n_workers=n,
             threads_per_worker=1,
