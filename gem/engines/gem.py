@@ -359,11 +359,12 @@ def contact_records(raws: list[StageContacts], rows: list[dict], contact: dict):
         return {}, {}
     cat = lambda field: np.concatenate([getattr(r, field) for r in raws])  # noqa: E731
     fn = cat("fn")
+    carrying = fn > 0
     # loaded rows before each stage's end: the stages' lengths in the table
-    loaded_before = np.concatenate([[0], np.cumsum(fn > 0)])
+    loaded_before = np.concatenate([[0], np.cumsum(carrying)])
     lengths = np.diff(loaded_before[np.cumsum([0] + [len(r.fn) for r in raws])])
     # rows by index, not by mask: take is 7x faster on (m, 3) arrays here
-    keep = np.flatnonzero(fn > 0)
+    keep = np.flatnonzero(carrying)
     loaded = lambda field: cat(field).take(keep, axis=0)  # noqa: E731
     pairs, normal, ft, fn = loaded("pairs"), loaded("normal"), loaded("ft"), fn.take(keep)
     table, per_stage = records.path_records(

@@ -260,12 +260,6 @@ def _rotate_between(v, a0, a1, a2, b0, b1, b2):
 
 
 @njit(cache=True, inline="always")
-def _rotate_about(v, axis, angle):
-    """In place: Rodrigues rotation of v about the unit axis by angle."""
-    _rodrigues(v, axis[0], axis[1], axis[2], np.cos(angle), np.sin(angle))
-
-
-@njit(cache=True, inline="always")
 def _rodrigues(v, u0, u1, u2, c, s):
     """In place: v c + (u × v) s + u (u·v)(1 − c) for the unit axis u."""
     v0, v1, v2 = v[0], v[1], v[2]
