@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -26,7 +27,11 @@ def cmd_pack(args) -> int:
     from gem.core import packing
     from gem.core.rundir import probe_writable
 
-    probe_writable(args.output)  # before a generation that may take minutes
+    if Path(args.output).is_dir():  # a packing is one file: not into or over a directory
+        raise BadInput("is a directory; a packing is written to a CSV file", file=args.output)
+    if args.seed < 0:
+        raise BadInput("the seed must be >= 0", key="--seed", value=args.seed)
+    probe_writable(args.output, directory=False)  # before a generation of minutes
     if args.cells is not None and args.kind != "fcc_block":
         raise BadInput("--cells applies to fcc_block only", key="--cells", value=args.cells)
     if args.kind == "fcc14":
@@ -128,8 +133,18 @@ def cmd_export(args) -> int:
         raise BadInput("export is for the DEM engines", key="--engine", value="gem")
     out = Path(args.output)
     probe_writable(out)
-    out.mkdir(parents=True, exist_ok=True)
-    script = adapter(args.engine).export(scene, out)
+    first_new = None  # the outermost directory the export makes, removed if it fails
+    for d in [out, *out.absolute().parents]:
+        if d.exists():
+            break
+        first_new = d
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        script = adapter(args.engine).export(scene, out)
+    except BaseException:
+        if first_new is not None:
+            shutil.rmtree(first_new, ignore_errors=True)
+        raise
     print(f"wrote {script}")
     return 0
 
@@ -141,9 +156,11 @@ def cmd_compare(args) -> int:
 
     from gem.compare.metrics import compare_runs
     from gem.compare.tolerances import load_tolerances
-    from gem.core.rundir import read_run
+    from gem.core.rundir import probe_writable, read_run
     from gem.report.markdown import summary_table, write_report
 
+    if getattr(args, "output", None):
+        probe_writable(args.output)  # before the comparison and its printout
     runs = [read_run(p) for p in args.runs]
     reference = None
     if getattr(args, "reference", None):
@@ -199,7 +216,7 @@ def cmd_tradeoff(args) -> int:
     )
     for item in args.set or []:
         argv += ["--set", item]
-    if args.workers:
+    if args.workers is not None:
         argv += ["--workers", str(args.workers)]
     if args.scheduler:
         argv += ["--scheduler", args.scheduler]

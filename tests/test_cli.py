@@ -60,6 +60,37 @@ def test_pack_bad_diameter_is_exit_2(tmp_path, capsys):
     assert not (tmp_path / "r.csv").exists()
 
 
+def test_pack_into_a_directory_is_exit_2_before_generating(tmp_path, capsys, monkeypatch):
+    """Defect: `gemwb pack random --n 50 -o DIR` generated the packing (minutes at 10^5),
+    then failed naming DIR.tmp, and left DIR.tmp written beside it. Answer: exit 2 naming
+    DIR before any generation; nothing written."""
+    from gem.packings import random as random_packing
+
+    def never(*args, **kwargs):
+        raise AssertionError("generated before the output was checked")
+
+    monkeypatch.setattr(random_packing, "generate_large", never)
+    out = tmp_path / "packings"
+    out.mkdir()
+    rc = run_cli("pack", "random", "--n", "50", "--seed", "1", "-o", out)
+    assert_bad_input(rc, capsys, out, "is a directory")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["packings"]
+    assert not any(out.iterdir())
+
+
+def test_a_failed_packing_write_leaves_no_temporary_file(tmp_path):
+    """write_packing writes a temporary file and renames it; when the rename fails (the
+    target is a directory) the error reaches the caller and no temporary file is left."""
+    from gem.core.packing import write_packing
+    from gem.packings.lattice import fcc14
+
+    target = tmp_path / "taken"
+    target.mkdir()
+    with pytest.raises(OSError):
+        write_packing(fcc14(0.02), target)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"]
+
+
 # ----------------------------------------------------------------------------- check
 
 
@@ -67,6 +98,21 @@ def test_check_prints_the_resolved_scene(tiny, capsys):
     assert run_cli("check", tiny) == 0
     out = capsys.readouterr().out
     assert "valid" in out and "[gem]" in out and "max_stages = 3" in out
+
+
+@pytest.mark.parametrize(
+    "item, needles",
+    [
+        ("nosuch.key=17", ("nosuch.key", "'17'", "unknown key")),
+        ("contact=17", ("contact", "'17'", "is a table")),
+        ("=17", ("=17", "--set needs KEY=VALUE")),
+    ],
+)
+def test_check_bad_set_names_key_and_value(tiny, capsys, item, needles):
+    """A --set of an unknown key or of a table names the value given (it said None), and an
+    empty key asks for KEY=VALUE (it said 'unknown key' of an empty name)."""
+    rc = run_cli("check", tiny, "--set", item)
+    assert_bad_input(rc, capsys, tiny.name, *needles)
 
 
 def test_check_bad_value_is_exit_2(tiny, capsys):
@@ -161,6 +207,19 @@ def test_export_writes_a_standalone_script(engine, tiny, tmp_path, capsys):
     out = tmp_path / engine
     assert run_cli("export", tiny, "--engine", engine, "-o", out) == 0
     assert [p for p in out.iterdir() if p.is_file()], "no script written"
+
+
+@pytest.mark.parametrize("engine", ["yade", "liggghts"])
+def test_export_of_a_bad_packing_is_exit_2_and_makes_no_directory(engine, tiny, tmp_path, capsys):
+    """Defect: `gemwb export` made its output directory (LIGGGHTS: and raw/ in it) before it
+    read the packing, so a bad packing left empty directories behind. Answer: exit 2 naming
+    the packing, and no directory made, nor any parent of it."""
+    packing = tiny.with_name("tiny.csv")
+    packing.write_text("id,x,y,z,radius,role\n0,0,0,0,-1,boundary\n")
+    out = tmp_path / "new" / "deck"
+    rc = run_cli("export", tiny, "--engine", engine, "-o", out)
+    assert_bad_input(rc, capsys, packing.name, "radius")
+    assert not (tmp_path / "new").exists()
 
 
 def test_export_gem_is_exit_2(tiny, tmp_path, capsys):
@@ -261,7 +320,7 @@ WRITERS = {
     "pack": lambda tiny, out: ("pack", "fcc14", "-o", out),
     "run": lambda tiny, out: ("run", tiny, "-o", out),
     "export": lambda tiny, out: ("export", tiny, "--engine", "yade", "-o", out),
-    "compare": None,  # writes its report after comparing: test_compare_unwritable_report
+    "compare": None,  # needs runs, not a scene: test_compare_unwritable_report_is_exit_2_…
     "tradeoff": lambda tiny, out: ("tradeoff", tiny, "--engines", "gem", "-o", out),
     "sweep": lambda tiny, out: (
         "sweep",
@@ -302,16 +361,32 @@ def test_an_output_that_cannot_be_written_is_exit_2_before_any_work(
     assert blocker.read_text() == "not a directory"
 
 
-def test_compare_unwritable_report_is_exit_2(tiny_run, tmp_path, capsys):
-    """The comparison is printed, then the report directory cannot be made: one line, exit
-    2 (an OSError the checks did not anticipate is still one line, naming its file)."""
+@pytest.mark.parametrize("where", ["under", "onto"])
+def test_compare_unwritable_report_is_exit_2_before_comparing(where, tiny_run, tmp_path, capsys):
+    """A report directory that cannot be made (under a regular file, or a regular file
+    itself): one line naming it, exit 2, before the comparison is computed or printed (it
+    used to print the whole comparison first and then fail on 'File exists')."""
     blocker = tmp_path / "a_file"
     blocker.write_text("x")
-    rc = run_cli("compare", tiny_run, tiny_run, "-o", blocker / "report")
-    err = capsys.readouterr().err
-    assert rc == 2 and "Traceback" not in err, err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
+    out = blocker / "report" if where == "under" else blocker
+    rc = run_cli("compare", tiny_run, tiny_run, "-o", out)
+    captured = capsys.readouterr()
+    assert rc == 2 and captured.out == "", captured.out
+    lines = [ln for ln in captured.err.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("gemwb: error:") and "a_file" in lines[0]
+    assert blocker.read_text() == "x"
+
+
+@pytest.mark.parametrize("command", ["export", "tradeoff", "sweep"])
+def test_a_directory_output_onto_a_file_is_exit_2(command, tiny, tmp_path, capsys):
+    """`-o FILE` where the command writes a directory: exit 2, 'exists and is not a
+    directory' naming it, the file untouched (it was the OSError 'File exists' after the
+    checks, or for compare after the work)."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    rc = run_cli(*WRITERS[command](tiny, blocker))
+    assert_bad_input(rc, capsys, blocker, "exists and is not a directory")
+    assert blocker.read_text() == "x"
 
 
 def test_tradeoff_bad_scene_writes_nothing(tiny, tmp_path, capsys):
@@ -321,6 +396,41 @@ def test_tradeoff_bad_scene_writes_nothing(tiny, tmp_path, capsys):
     rc = run_cli("tradeoff", tiny, tmp_path / "missing.toml", "--engines", "gem", "-o", out)
     assert_bad_input(rc, capsys, "missing.toml")
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["tradeoff", "sweep"])
+@pytest.mark.parametrize(
+    "option, needles",
+    [
+        (("--engines", "gem,nosuch"), ("--engines", "'nosuch'", "unknown engine")),
+        (("--engines", ","), ("--engines", "at least one engine")),
+        (("--workers", "0"), ("--workers = 0", ">= 1")),
+        (("--workers", "-2"), ("--workers = -2", ">= 1")),
+    ],
+)
+def test_study_options_are_checked_before_anything_is_written(
+    command, option, needles, tiny, tmp_path, capsys
+):
+    """Defects: `gemwb tradeoff --engines nosuch` ended in a KeyError traceback after making
+    its output directory, and `--workers 0` ran on one worker per core as if it had not
+    been given. Answer, for tradeoff and sweep alike: exit 2 naming the option and value,
+    no output directory."""
+    out = tmp_path / "out"
+    grid = ("--grid", "loading.max_stages=1,2") if command == "sweep" else ()
+    args = ("--engines", "gem") + grid + option if option[0] != "--engines" else grid + option
+    rc = run_cli(command, tiny, *args, "-o", out)
+    assert_bad_input(rc, capsys, *needles)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kind", ["random", "random141"])
+def test_pack_negative_seed_is_exit_2(kind, tmp_path, capsys):
+    """Defect: a negative --seed reached numpy's generator and ended in a ValueError
+    traceback. Answer: exit 2 naming --seed, nothing written."""
+    size = ("--n", "25") if kind == "random" else ()
+    rc = run_cli("pack", kind, *size, "--seed", "-1", "-o", tmp_path / "p.csv")
+    assert_bad_input(rc, capsys, "--seed = -1")
+    assert not any(tmp_path.iterdir())
 
 
 # ----------------------------------------------------------------------------- all

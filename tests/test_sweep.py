@@ -459,3 +459,35 @@ def test_a_point_is_timed_after_earlier_garbage_is_collected(cage, monkeypatch):
             gc.enable()
     assert rec["status"] == "ok" and rec["repeats"] == 3
     assert seen == [True, False, False]
+
+
+@pytest.mark.parametrize("study", ["verify", "extremes", "bench"])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [(["--engines", "yade,ligghts"], "'ligghts'"), (["--engines", ","], "at least one")],
+)
+def test_a_study_with_a_bad_engine_list_ends_before_any_run(study, argv, needle, capsys):
+    """Defect: `python -m gem.studies.verify --engines yade,ligghts` (a typo) ran every case,
+    failed each with 'unknown engine' and wrote a FAIL report over the committed one.
+    Answer, for the three studies that take --engines: argparse's exit 2 with one error
+    line naming the value, before anything runs (a report written would need a run)."""
+    import importlib
+
+    module = importlib.import_module(f"gem.studies.{study}")
+    with pytest.raises(SystemExit) as stop:
+        module.main(argv)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and needle in err.splitlines()[-1], err
+
+
+def test_bench_with_an_unknown_case_ends_before_any_run(capsys):
+    """Defect: `python -m gem.studies.bench --cases nosuch` ended in a KeyError traceback.
+    Answer: argparse's exit 2 naming the case and the known ones."""
+    from gem.studies import bench
+
+    with pytest.raises(SystemExit) as stop:
+        bench.main(["--cases", "fcc172,nosuch"])
+    assert stop.value.code == 2
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert "'nosuch'" in last and "random141" in last, last

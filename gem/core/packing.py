@@ -131,6 +131,8 @@ def _hull_margin(p):
                         above += 1
                     elif s < -HULL_SIDE_TOL:
                         below += 1
+                    if above and below:
+                        break  # not a facet, whatever the other points do
                 if above and below:
                     continue  # points on both sides: not a facet
                 if not above and not below:
@@ -224,8 +226,12 @@ def write_packing(p: Packing, path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(to_csv_text(p))
-    tmp.replace(path)
+    try:
+        tmp.write_text(to_csv_text(p))
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # nothing half-written is left beside the target
+        raise
 
 
 def read_packing(path, *, touch_tol: float = 1e-9) -> Packing:

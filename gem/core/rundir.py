@@ -363,14 +363,17 @@ def contacts_file(path) -> Path | None:
     return None
 
 
-def probe_writable(path) -> None:
+def probe_writable(path, *, directory: bool = True) -> None:
     """Raise :class:`BadInput` unless a directory can be made (or replaced) at ``path`` and
     written into, before any work: its nearest existing ancestor, and ``path`` itself if it
     is a directory already, must take a new entry (tried with a temporary directory that
-    is removed at once: permission bits say nothing to root). Nothing is left behind."""
+    is removed at once: permission bits say nothing to root). Nothing is left behind.
+    ``directory=False``: ``path`` is a file to be written (an existing file is replaced)."""
     from gem.core.errors import BadInput
 
     path = Path(path).absolute()
+    if directory and path.exists() and not path.is_dir():
+        raise BadInput("exists and is not a directory", file=path)
     ancestor = path.parent
     while not ancestor.exists() and ancestor != ancestor.parent:
         ancestor = ancestor.parent

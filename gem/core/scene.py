@@ -413,15 +413,16 @@ def _parse_override_value(text: str, key: Key, file, dotted):
         ) from None
 
 
-def _lookup(dotted: str, file):
+def _lookup(dotted: str, file, text: str | None = None):
+    """The schema's Key at ``dotted``; BadInput naming the value given (``text``) if none."""
     parts = dotted.split(".")
     node = SCHEMA
     for part in parts:
         if not isinstance(node, dict) or part not in node:
-            raise BadInput("unknown key", file=file, key=dotted, value=None)
+            raise BadInput("unknown key", file=file, key=dotted, value=text)
         node = node[part]
     if not isinstance(node, Key):
-        raise BadInput("is a table, not a key", file=file, key=dotted, value=None)
+        raise BadInput("is a table, not a key", file=file, key=dotted, value=text)
     return node
 
 
@@ -429,9 +430,11 @@ def apply_override(data: dict, item: str, file) -> None:
     if "=" not in item:
         raise BadInput("--set needs KEY=VALUE", file=file, key=item, value=None)
     dotted, text = item.split("=", 1)
-    dotted = dotted.strip()
-    key = _lookup(dotted, file)
-    value = _parse_override_value(text.strip(), key, file, dotted)
+    dotted, text = dotted.strip(), text.strip()
+    if not dotted:
+        raise BadInput("--set needs KEY=VALUE", file=file, key=item, value=None)
+    key = _lookup(dotted, file, text)
+    value = _parse_override_value(text, key, file, dotted)
     node = data
     *heads, last = dotted.split(".")
     for h in heads:

@@ -294,12 +294,7 @@ def export(scene, out_dir: Path, *, strain_stages=None, strain_step: float = 2e-
     from gem.core.packing import read_packing
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / RAW_DIR).mkdir(exist_ok=True)
-    for old in (out_dir / RAW_DIR).iterdir():  # the deck appends: start clean
-        if old.is_file():
-            old.unlink()
-    packing = read_packing(scene.packing_path)
+    packing = read_packing(scene.packing_path)  # bad input before anything is written
     settings = settings_of(scene)
     if not settings["max_strain"] < 1.0:
         from gem.core.errors import BadInput
@@ -311,6 +306,11 @@ def export(scene, out_dir: Path, *, strain_stages=None, strain_step: float = 2e-
             key=f"{NAME}.max_strain",
             value=settings["max_strain"],
         )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / RAW_DIR).mkdir(exist_ok=True)
+    for old in (out_dir / RAW_DIR).iterdir():  # the deck appends: start clean
+        if old.is_file():
+            old.unlink()
     contact = scene.data["contact"]
     load = scene.data["loading"]
     p0 = float(load["p0"])

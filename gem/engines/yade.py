@@ -142,8 +142,8 @@ def export(scene, out_dir: Path, *, strain_stages=None, ramp_checks: int = 20) -
     from gem.engines.dem import derived_settings
 
     out_dir = Path(out_dir)
+    packing = read_packing(scene.packing_path)  # bad input before anything is written
     out_dir.mkdir(parents=True, exist_ok=True)
-    packing = read_packing(scene.packing_path)
     shutil.copyfile(scene.packing_path, out_dir / PACKING_NAME)
     centre = boundary_centre(packing)
     v0 = hull_volume(packing.pos[packing.boundary])

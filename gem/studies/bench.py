@@ -592,9 +592,14 @@ def main(argv=None) -> int:
         return 0
     quiet = not sys.stderr.isatty() or bool(os.environ.get("CI"))
     say = (lambda m: None) if quiet else (lambda m: print(m, file=sys.stderr, flush=True))
-    chosen = [cases[c] for c in args.cases.split(",")] if args.cases else CASES
+    unknown = [c for c in (args.cases or "").split(",") if c and c not in cases]
+    if unknown:
+        ap.error(f"--cases = {unknown[0]!r}: unknown case (choose {', '.join(cases)})")
+    chosen = [cases[c] for c in args.cases.split(",") if c] if args.cases else CASES
     chosen = [c for c in chosen if c.n_nominal <= args.max_n]
-    engines = [e for e in args.engines.split(",") if e]
+    from gem.studies.sweep import engines_or_exit
+
+    engines = engines_or_exit(ap, args)
     from gem.engines import adapter
 
     if args.generate and any(c.label == "random100k" for c in chosen):

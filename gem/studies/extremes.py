@@ -336,8 +336,9 @@ def main(argv=None) -> int:
         "directory; on a multi-machine cluster give one every worker can reach)",
     )
     args = ap.parse_args(argv)
-    engines = [e for e in args.engines.split(",") if e]
-    from gem.studies.sweep import run_points
+    from gem.studies.sweep import engines_or_exit, run_points
+
+    engines = engines_or_exit(ap, args)
 
     cells = {}
     with tempfile.TemporaryDirectory(prefix="gem-extremes-", dir=args.workdir) as tmp:

@@ -149,6 +149,46 @@ def add_cluster_arguments(ap) -> None:
     ap.add_argument("--scheduler", default=None, help="Dask scheduler address ($GEMWB_SCHEDULER)")
 
 
+def parse_engines(text: str) -> list[str]:
+    """``--engines a,b``: the engines named, each one of gem.engines.ENGINES (BadInput
+    naming the first that is not; none at all is BadInput too)."""
+    from gem.core.errors import BadInput
+    from gem.engines import ENGINES
+
+    engines = [e for e in text.split(",") if e]
+    for e in engines:
+        if e not in ENGINES:
+            raise BadInput(
+                f"unknown engine (choose {', '.join(ENGINES)})", key="--engines", value=e
+            )
+    if not engines:
+        raise BadInput("name at least one engine", key="--engines", value=text)
+    return engines
+
+
+def check_workers(workers: int | None) -> None:
+    """``--workers N``: None (one per core) or N >= 1 (0 used to mean the default)."""
+    from gem.core.errors import BadInput
+
+    if workers is not None and workers < 1:
+        raise BadInput(
+            "must be >= 1 (leave it out for one per core)", key="--workers", value=workers
+        )
+
+
+def engines_or_exit(ap, args) -> list[str]:
+    """A study's ``--engines`` (and ``--workers``, where it has them) checked as
+    :func:`parse_engines` and :func:`check_workers` do; bad input ends the command through
+    ``ap.error`` (usage, one error line, exit 2) before any run or report is written."""
+    from gem.core.errors import BadInput
+
+    try:
+        check_workers(getattr(args, "workers", None))
+        return parse_engines(args.engines)
+    except BadInput as exc:
+        ap.error(str(exc))
+
+
 def show_progress(progress: bool | None = None) -> bool:
     if progress is not None:
         return progress
@@ -345,6 +385,7 @@ def client_for(workers: int | None = None, scheduler: str | None = None):
         return
     import dask
 
+    check_workers(workers)
     n = workers or os.cpu_count() or 1
     # (A cluster given by ``scheduler`` is the user's: its workers keep their own settings.)
     with dask.config.set(WORKER_CONFIG):
@@ -651,14 +692,8 @@ def main(args) -> int:
     """``gemwb sweep`` (the CLI wires its arguments here)."""
     from gem.core.errors import BadInput
 
-    engines = [e for e in args.engines.split(",") if e]
-    from gem.engines import ENGINES
-
-    for e in engines:
-        if e not in ENGINES:
-            raise BadInput(
-                f"unknown engine (choose {', '.join(ENGINES)})", key="--engines", value=e
-            )
+    engines = parse_engines(args.engines)
+    check_workers(args.workers)
     if not args.grid:
         raise BadInput("give at least one --grid KEY=V1,V2,…", file=args.scene, key="--grid")
     grid = parse_grid(args.grid, args.scene)

@@ -412,7 +412,7 @@ def main(argv=None) -> int:
     from gem.report.markdown import md_table
     from gem.core.rundir import probe_writable
     from gem.core.scene import load_scene
-    from gem.studies.sweep import client_for, failures
+    from gem.studies.sweep import check_workers, client_for, failures, parse_engines
 
     ap = argparse.ArgumentParser(prog="gemwb tradeoff")
     ap.add_argument(
@@ -428,7 +428,8 @@ def main(argv=None) -> int:
         "--repeats", type=int, default=3, help="timing repeats for GEM runs (DEM runs once)"
     )
     args = ap.parse_args(argv)
-    engines = [e for e in args.engines.split(",") if e]
+    engines = parse_engines(args.engines)
+    check_workers(args.workers)
     cases = (
         [(Path(s).stem, s, tuple(args.set)) for s in args.scenes]
         if args.scenes

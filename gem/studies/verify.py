@@ -328,7 +328,9 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--report", default=str(REPORT))
     args = ap.parse_args(argv)
-    engines = [e for e in args.engines.split(",") if e]
+    from gem.studies.sweep import engines_or_exit
+
+    engines = engines_or_exit(ap, args)
     cases = PROFILES[args.profile]["cases"]
     t0 = time.perf_counter()
     if args.update_reference:
