@@ -27,8 +27,6 @@ def cmd_pack(args) -> int:
     from gem.core import packing
     from gem.core.rundir import probe_writable
 
-    if Path(args.output).is_dir():  # a packing is one file: not into or over a directory
-        raise BadInput("is a directory; a packing is written to a CSV file", file=args.output)
     if args.seed < 0:
         raise BadInput("the seed must be >= 0", key="--seed", value=args.seed)
     probe_writable(args.output, directory=False)  # before a generation of minutes

@@ -368,12 +368,15 @@ def probe_writable(path, *, directory: bool = True) -> None:
     written into, before any work: its nearest existing ancestor, and ``path`` itself if it
     is a directory already, must take a new entry (tried with a temporary directory that
     is removed at once: permission bits say nothing to root). Nothing is left behind.
-    ``directory=False``: ``path`` is a file to be written (an existing file is replaced)."""
+    ``directory=False``: ``path`` is a file to be written (an existing file is replaced, an
+    existing directory is refused)."""
     from gem.core.errors import BadInput
 
     path = Path(path).absolute()
     if directory and path.exists() and not path.is_dir():
         raise BadInput("exists and is not a directory", file=path)
+    if not directory and path.is_dir():
+        raise BadInput("is a directory; a file is written here", file=path)
     ancestor = path.parent
     while not ancestor.exists() and ancestor != ancestor.parent:
         ancestor = ancestor.parent
