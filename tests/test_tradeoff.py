@@ -25,10 +25,11 @@ def test_tradeoff_gem_only_all_settings_converge(tmp_path):
     assert set(runs["engine"]) == {"gem"}
     assert (runs["status"] == "ok").all()
     # the reference check, 6 increments, 4 Newton tolerances, 4 path tolerances besides the
-    # default, x4 with whole stages, small geometry and the consolidation increment x4
-    # (18); then both increments x4, x8 ... x128, each at the default and at 5 coarse path
-    # tolerances, and at those 5 with the Newton tolerance 1e-4 and 1e-6 (6 x 16)
-    assert len(runs) == 18 + 6 * (1 + 5 + 2 * 5)
+    # default, x4 with whole stages, small geometry, contact events located (as shipped, x4,
+    # x4 with whole stages) and the consolidation increment x4 (21); then both increments
+    # x4, x8 ... x128, each at the default and at 5 coarse path tolerances, and at those 5
+    # with the Newton tolerance 1e-4 and 1e-6 (6 x 16)
+    assert len(runs) == 21 + 6 * (1 + 5 + 2 * 5)
     readme = (out / "README.md").read_text()
     assert "## Every run" in readme and "error_note" in readme
     assert "nan" not in readme.lower().replace("nanosec", "")

@@ -238,6 +238,16 @@ SCHEMA: dict[str, Any] = {
             "into ceil(turn / path_tolerance) pieces, down to 2^-max_halvings of it; "
             "0: whole stages",
         ),
+        "events": Key(
+            "off",
+            str,
+            one_of("off", "locate"),
+            "locate: a converged step is advanced from contact-status change to change "
+            "(a pair starting or stopping to slide, opening, closing), each located on the "
+            "equilibria of the step's fractions to 1e-3 of the step; off: each step in one "
+            "backward-Euler update of the contact law (exact through a slip onset in a fixed "
+            "direction; meta.json contact_events counts them)",
+        ),
     },
     "yade": {
         **_dem_common(0.8),

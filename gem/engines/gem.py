@@ -75,6 +75,7 @@ def solver_settings(scene) -> Settings:
         rotations=models_rotations(scene),
         boundary_rotation_free=scene.data["boundary"]["rotation"] == "free",
         path_tolerance=g["path_tolerance"],
+        events=g["events"],
         linear_solver=g["linear_solver"],
         snap_through=g["snap_through"],
         unstable=g["unstable"],
@@ -192,6 +193,7 @@ def simulate_tables(scene, *, progress: bool | None = None):
 
         bar = tqdm(total=n_targets, desc=f"gem {scene.name}", unit="stage", leave=False)
     total_iterations = 0
+    located_events = {}  # stage: contact events located inside it (gem.events = "locate")
     model = solver_model(scene, packing)
     settings = solver_settings(scene)
     frozen = np.zeros(packing.n, bool)
@@ -200,6 +202,8 @@ def simulate_tables(scene, *, progress: bool | None = None):
     detached_spans: list[dict] = []  # runs of stages with the same detached spheres
     for out, model in scene_path(scene, packing, targets, ws, model, settings):
         total_iterations += out.iterations
+        if out.events:
+            located_events[int(out.stage)] = int(out.events)
         if not out.converged and not rows and ws.closing_strain is not None:
             end_reason = "no_equilibrium"
             end_detail = (
@@ -288,6 +292,10 @@ def simulate_tables(scene, *, progress: bool | None = None):
         end_time=now_iso(),
         wall_s=time.perf_counter() - t0,
         total_iterations=total_iterations,
+        contact_events={
+            "located": sum(located_events.values()),
+            "per_stage": [[stage, k] for stage, k in located_events.items()],
+        },
         last_converged_stage=int(rows[-1]["stage"]) if rows else 0,
         n_targets=n_targets,
         model={

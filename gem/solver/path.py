@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from gem.solver import assembly, kinematics
+from gem.solver import assembly, events, kinematics
 from gem.solver.linear import LinearSolver, choose, single_blas_thread
 from gem.solver.settings import Settings
 from gem.solver.stability import unstable_mode
@@ -29,6 +29,8 @@ from gem.solver.stage import (
     Workspace,
     candidate_pairs,
     carry_history,
+    match_pairs,
+    same_pairs,
     solve_stage,
     stress_strain_tangent,
     touching_pairs,
@@ -148,6 +150,18 @@ class StageOutcome:
     relaxed: bool = False  # reached by relaxation through a snap-through (reach)
     relax_failure: str = ""  # a failed stage: why its relaxation failed too (reach)
     departed: int = 0  # unstable equilibria left by relaxation in the stage (leave_unstable)
+    events: int = 0  # contact events located inside the stage (by_events)
+
+
+def fraction_target(start: StageTarget, target: StageTarget, eq, f: float) -> StageTarget:
+    """The target a fraction ``f`` of the way from ``start`` (reached at ``eq``) to ``target``."""
+    return StageTarget(
+        target.stage,
+        target.phase,
+        start.stress + f * (target.stress - start.stress),
+        target.strain_control,
+        np.where(target.strain_control, eq.strain + f * (target.strain - eq.strain), target.strain),
+    )
 
 
 def advance(
@@ -161,16 +175,35 @@ def advance(
     halve_failures: bool = True,
 ) -> tuple[StageResult, int]:
     """Reach ``target`` from ``eq`` (at ``start``) in sub-steps: halved when a step finds no
-    equilibrium, and split into ⌈turn / path_tolerance⌉ equal pieces when a sliding
-    contact's force turns by more than ``settings.path_tolerance`` (radians) in it. The
-    Coulomb corrector integrates a step in one backward-Euler update, exact for a fixed slip
-    direction and off by O(turn) otherwise, so the tolerance sets the path error
-    (docs/model.md, "The stage solve"). No piece is finer than 2^-max_halvings of the
-    stage. Pieces of a converged step are not halved when they fail (``halve_failures``):
-    the step is kept whole at once, instead of being searched below for an accuracy the
-    contact statuses do not allow (random1k: 65 sub-steps per stage, 64 of them discarded).
-    Returns the result and the number of sub-steps solved."""
+    equilibrium, split at its contact events with ``settings.events`` = "locate"
+    (:func:`by_events`), and split into ⌈turn / path_tolerance⌉ equal pieces when a sliding
+    contact's force turns by more than ``settings.path_tolerance`` (radians) in it
+    (:func:`by_turn`). Returns the result and the number of sub-steps solved."""
     res = solve_detaching(model, settings, ws, eq, target)
+    if res.converged and settings.events == "locate":
+        return by_events(model, settings, ws, eq, start, target, res, halvings_left)
+    return by_turn(model, settings, ws, eq, start, target, res, halvings_left, halve_failures)
+
+
+def by_turn(
+    model: Model,
+    settings: Settings,
+    ws: Workspace,
+    eq: Equilibrium,
+    start: StageTarget,
+    target: StageTarget,
+    res: StageResult,
+    halvings_left: int,
+    halve_failures: bool,
+) -> tuple[StageResult, int]:
+    """The step ``eq`` → ``target`` whose one-step solve gave ``res``, sub-stepped as
+    :func:`advance` says. The Coulomb corrector integrates a step in one backward-Euler
+    update, exact for a fixed slip direction and off by O(turn) otherwise, so the tolerance
+    sets the path error (docs/model.md, "The stage solve"). No piece is finer than
+    2^-max_halvings of the stage. Pieces of a converged step are not halved when they fail
+    (``halve_failures``): the step is kept whole at once, instead of being searched below
+    for an accuracy the contact statuses do not allow (random1k: 65 sub-steps per stage, 64
+    of them discarded). A converged ``res`` gives a converged result."""
     frozen = ws.frozen.copy()
     tol = settings.path_tolerance
     turn = slip_turn(model, eq, res.equilibrium, settings.small) if res.converged else 0.0
@@ -186,19 +219,10 @@ def advance(
         return res, 1
     k = 2 if not res.converged else min(math.ceil(turn / tol), 2**halvings_left)
     levels = max(1, math.ceil(math.log2(k)))
-    spent, pieces, here, at, coarse = res.iterations, 1, eq, start, 0
+    spent, pieces, here, at, coarse, located = res.iterations, 1, eq, start, 0, 0
     piece = res
     for i in range(1, k + 1):
-        f = i / k
-        step = StageTarget(
-            target.stage,
-            target.phase,
-            start.stress + f * (target.stress - start.stress),
-            target.strain_control,
-            np.where(
-                target.strain_control, eq.strain + f * (target.strain - eq.strain), target.strain
-            ),
-        )
+        step = fraction_target(start, target, eq, i / k)
         piece, more = advance(
             model, settings, ws, here, at, step, halvings_left - levels, not res.converged
         )
@@ -206,7 +230,7 @@ def advance(
         if not piece.converged:
             break
         here, at = piece.equilibrium, step
-        coarse += piece.coarse
+        coarse, located = coarse + piece.coarse, located + piece.events
     if res.converged and not piece.converged:
         # the finer pieces found no equilibrium where the whole step did: typically
         # contacts sitting exactly at the Coulomb limit, which small steps flip between
@@ -217,9 +241,154 @@ def advance(
             ws.set_frozen(frozen)  # the spheres held when the whole step converged
         return res, pieces
     if piece.converged:
-        piece.coarse = coarse
+        piece.coarse, piece.events = coarse, located
     piece.iterations = spent
     return piece, pieces
+
+
+EVENT_TOLERANCE = 1e-3  # an event is located to this fraction of its step
+EVENT_PROBES = 12  # solves spent locating one event, at most
+MAX_EVENTS = 64  # events split off one step, at most (the rest is then one step)
+
+
+def by_events(
+    model: Model,
+    settings: Settings,
+    ws: Workspace,
+    eq: Equilibrium,
+    start: StageTarget,
+    target: StageTarget,
+    res: StageResult,
+    halvings_left: int,
+) -> tuple[StageResult, int]:
+    """The converged step ``eq`` → ``target`` (``res``) advanced from contact event to contact
+    event (``settings.events`` = "locate"): the first status change inside it is located
+    (:func:`locate_event`), the step up to there is kept (sub-stepped by :func:`by_turn`),
+    and the rest is solved again as one step, until no change is left inside it. A piece
+    that finds no equilibrium where the whole step did keeps the whole step, as
+    :func:`by_turn` does (counted in ``coarse``)."""
+    frozen = ws.frozen.copy()
+    here, at, whole = eq, start, res
+    spent, pieces, coarse, located = res.iterations, 0, 0, 0
+    while True:
+        found, probes = (None, 0)
+        if located < MAX_EVENTS:
+            found, probes = locate_event(model, settings, ws, here, at, target, whole)
+        spent += probes
+        if found is None:
+            piece, more = by_turn(
+                model, settings, ws, here, at, target, whole, halvings_left, False
+            )
+            spent += piece.iterations - whole.iterations
+            pieces, coarse = pieces + more, coarse + piece.coarse
+            located += piece.events
+            break
+        f, first = found
+        mid = fraction_target(at, target, here, f)
+        piece, more = by_turn(model, settings, ws, here, at, mid, first, halvings_left, False)
+        spent += piece.iterations - first.iterations
+        pieces, coarse = pieces + more, coarse + piece.coarse
+        located += piece.events + 1
+        here, at = piece.equilibrium, mid
+        whole = solve_detaching(model, settings, ws, here, target)
+        spent += whole.iterations
+        if not whole.converged:
+            res.iterations, res.coarse = spent, 1
+            if not np.array_equal(ws.frozen, frozen):
+                ws.set_frozen(frozen)
+            return res, pieces + 1
+    piece.iterations, piece.coarse, piece.events = spent, coarse, located
+    return piece, pieces
+
+
+def locate_event(
+    model: Model,
+    settings: Settings,
+    ws: Workspace,
+    eq: Equilibrium,
+    start: StageTarget,
+    target: StageTarget,
+    res: StageResult,
+):
+    """The first contact-status change (a pair starting or stopping to slide, opening or
+    closing) inside the converged step ``eq`` → ``target`` (``res``), located on the
+    equilibria of the step's fractions (gem.solver.events): ((fraction, the converged
+    result there), probe iterations), the fraction within EVENT_TOLERANCE after the change;
+    (None, iterations) when the step's changes all happen at its start or its end, or a
+    probe finds no equilibrium or another candidate list."""
+    end = res.equilibrium
+    if eq.contacts is None or end is None:
+        return None, 0
+    pairs, law, radius = end.pairs, model.law, model.radius
+    start_cs, active0, sliding0 = start_contacts(model, eq, pairs)
+    if not events.changed(end.contacts, active0, sliding0).any():
+        return None, 0
+
+    def margins(cs):
+        return events.margins(law, radius, pairs, cs, active0, sliding0)
+
+    # a pair whose margin is this small at the start changes at the start, not inside the
+    # step (a sliding pair that sticks at once): a change counts only where the pair's
+    # margin was positive at the last fraction without one (``a``)
+    floor = 1e-9 * max(law.mu * float(end.contacts.fn.max(initial=0.0)), 1e-300)
+    m_0 = margins(start_cs)
+    a, cs_a = 0.0, start_cs
+    a1, cs_a1 = 0.0, start_cs  # the fraction without a change before ``a`` (secant)
+    b, cs_b, best, frozen_b = 1.0, end.contacts, res, ws.frozen.copy()
+    spent, after = 0, 0
+    for _probe in range(EVENT_PROBES):
+        m_a = margins(cs_a)
+        crossing = events.changed(cs_b, active0, sliding0) & (m_a > floor)
+        if not crossing.any() or b - a <= EVENT_TOLERANCE:
+            break
+        f = np.inf
+        if after < 2:  # (two tries in a row after the change: bisect instead)
+            f = events.predicted_fraction(law, radius, pairs, cs_a1, a1, cs_a, a, active0, crossing)
+        if a == 0.0 and after < 2:
+            # nothing known inside the step before the change yet: halfway to the chord's zero
+            f = 0.5 * events.chord_fraction(m_0, margins(cs_b), b, crossing)
+        elif f < b:
+            # just after the predicted change, then just before it: an exact prediction (a
+            # linear regime) is bracketed to the tolerance in two solves
+            tol = EVENT_TOLERANCE
+            f = f + 0.5 * tol if f + 0.5 * tol < b else b - 0.999 * tol
+        if not a < f < b:
+            f = 0.5 * (a + b)
+        probe = solve_detaching(model, settings, ws, eq, fraction_target(start, target, eq, f))
+        spent += probe.iterations
+        if not probe.converged or not same_pairs(probe.equilibrium.pairs, pairs):
+            return None, spent
+        cs = probe.equilibrium.contacts
+        if (events.changed(cs, active0, sliding0) & (m_a > floor)).any():
+            b, cs_b, best, frozen_b, after = f, cs, probe, ws.frozen.copy(), after + 1
+        else:
+            a1, cs_a1, a, cs_a, after = a, cs_a, f, cs, 0
+    if not np.array_equal(ws.frozen, frozen_b):
+        ws.set_frozen(frozen_b)  # the spheres held in the state kept
+    if best is res or b - a > EVENT_TOLERANCE:
+        return None, spent
+    return (b, best), spent
+
+
+def start_contacts(model: Model, eq: Equilibrium, pairs: np.ndarray):
+    """What the event margins read at the step's start, for ``pairs``: overlap, fn and the
+    trial force (there the force carried from ``eq``), and each pair's status at ``eq``
+    (active, sliding). A pair outside ``eq``'s list was farther apart than the candidate
+    margin: open, its overlap from the centres."""
+    from types import SimpleNamespace
+
+    cs = eq.contacts
+    if same_pairs(eq.pairs, pairs):
+        at_start = SimpleNamespace(overlap=cs.overlap, fn=cs.fn, ft_trial=eq.ft)
+        return at_start, cs.active.copy(), cs.sliding.copy()
+    i, j = pairs[:, 0], pairs[:, 1]
+    overlap = model.radius[i] + model.radius[j] - np.linalg.norm(eq.pos[j] - eq.pos[i], axis=1)
+    m = len(pairs)
+    fn, ft, active, sliding = np.zeros(m), np.zeros((m, 3)), np.zeros(m, bool), np.zeros(m, bool)
+    hit, at = match_pairs(eq.pairs, pairs, model.n)
+    overlap[hit], fn[hit], ft[hit] = cs.overlap[at], cs.fn[at], eq.ft[at]
+    active[hit], sliding[hit] = cs.active[at], cs.sliding[at]
+    return SimpleNamespace(overlap=overlap, fn=fn, ft_trial=ft), active, sliding
 
 
 def solve_to(
@@ -449,6 +618,7 @@ def _stages(model: Model, settings: Settings, ws: Workspace, targets, detached):
             relaxed=res.relaxed,
             relax_failure=res.relax_failure,
             departed=res.departed,
+            events=res.events,
         )
         if not res.converged and res.reason != "wall-clock limit":
             try:

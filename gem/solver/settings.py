@@ -18,6 +18,9 @@ class Settings:
     boundary_rotation_free: bool = False
     linear_solver: str = "auto"  # see gem.solver.linear.choose
     path_tolerance: float = 0.0  # largest slip-direction turn (rad) per sub-step; 0: off
+    # "locate": a converged step is advanced from contact-status change to change
+    # (path.by_events); "off": each step in one backward-Euler update
+    events: str = "off"
     reuse_factor: bool = True  # modified Newton while contact statuses do not change
     # Newton's tangent of a sliding contact gets this × kt across the normal while statuses
     # change (docs/model.md, "GEM stage solve"); None: SLIDING_STIFFNESS for systems

@@ -102,6 +102,7 @@ class StageResult:
     relaxed: bool = False  # reached by relaxation (newton.relax) through a snap-through
     relax_failure: str = ""  # a failed stage: why its relaxation found no equilibrium either
     departed: int = 0  # unstable equilibria left by relaxation on the way (path.leave_unstable)
+    events: int = 0  # contact events located inside the stage (path.by_events)
 
 
 @dataclass
@@ -195,6 +196,19 @@ def same_pairs(a: np.ndarray, b: np.ndarray) -> bool:
     return a is b or (len(a) == len(b) and np.array_equal(a, b))
 
 
+def match_pairs(old: np.ndarray, pairs: np.ndarray, n: int):
+    """Where each pair of ``pairs`` is in the list ``old``: (found (m,) bool, the old indices
+    of the found ones)."""
+    hit = np.zeros(len(pairs), bool)
+    if not (len(old) and len(pairs)):
+        return hit, np.zeros(0, np.int64)
+    old_key, new_key = pair_keys(old, n), pair_keys(pairs, n)
+    order = np.argsort(old_key)
+    loc = np.minimum(np.searchsorted(old_key[order], new_key), len(old_key) - 1)
+    hit = old_key[order][loc] == new_key
+    return hit, order[loc[hit]]
+
+
 def carry_history(old: Equilibrium, pairs: np.ndarray, n: int, sliding: bool = False):
     """Tangential force and normal of the new candidate list, from the old one by pair key
     (and, with ``sliding``, whether the pair slid at ``old``)."""
@@ -210,17 +224,11 @@ def carry_history(old: Equilibrium, pairs: np.ndarray, n: int, sliding: bool = F
     slid = np.zeros(len(pairs), bool)
     branch = old.pos[pairs[:, 1]] - old.pos[pairs[:, 0]]
     normal = branch / np.linalg.norm(branch, axis=1)[:, None]
-    if len(old.pairs) and len(pairs):
-        old_key = pair_keys(old.pairs, n)
-        new_key = pair_keys(pairs, n)
-        order = np.argsort(old_key)
-        loc = np.searchsorted(old_key[order], new_key)
-        loc = np.minimum(loc, len(old_key) - 1)
-        hit = old_key[order][loc] == new_key
-        ft[hit] = old.ft[order][loc[hit]]
-        normal[hit] = old.normal[order][loc[hit]]
-        if sliding and old.contacts is not None:
-            slid[hit] = old.contacts.sliding[order][loc[hit]]
+    hit, at = match_pairs(old.pairs, pairs, n)
+    ft[hit] = old.ft[at]
+    normal[hit] = old.normal[at]
+    if sliding and old.contacts is not None:
+        slid[hit] = old.contacts.sliding[at]
     return (ft, normal, slid) if sliding else (ft, normal)
 
 

@@ -79,6 +79,15 @@ def sweeps(scene, engines) -> list[Setting]:
             Setting("gem", "increment, path_tolerance", "×4, 0", shear_increment(4.0) + whole)
         )
         out.append(Setting("gem", "geometry", "small", ("gem.geometry=small",)))
+        # contact events located inside the steps (gem.events): as shipped, at ×4, and at ×4
+        # with whole stages, where an error of integrating through an event would show most
+        located = ("gem.events=locate",)
+        for knob, value, extra in (
+            ("events", "locate", ()),
+            ("events, increment", "locate, ×4", shear_increment(4.0)),
+            ("events, increment, path_tolerance", "locate, ×4, 0", shear_increment(4.0) + whole),
+        ):
+            out.append(Setting("gem", knob, value, extra + located))
     for e in engines:
         # consolidation in a quarter of the stages, for every engine: fcc14 is 84
         # consolidation stages and 42-100 shear stages, the same in every other setting
