@@ -19,9 +19,18 @@ Problems and the answers they must give:
   to 1e-9 p0, its residual below gem.tolerance; its strain is not the tangent's
   continuation (jump_ratio above gem.jump_factor), and it is the only stage marked relaxed;
 - where no equilibrium exists (fcc14 μσ = −1 past its peak at stage 183) relaxation finds
-  none either, and the path ends as without it: same stage, same τoct/p, same end reason.
+  none either, and the path ends as without it: same stage, same τoct/p, same end reason;
+- random141 consolidated in steps of 0.0035 (its first target a sixth of the shipped 0.02,
+  far below the pressure it was generated at: the packing unloads toward jamming, about
+  100 of its 266 contacts open, and under the default schedule the rest chatter between
+  statuses without rest): the slower schedule (newton.PATIENT_RELAX) brings the first
+  stage to rest, and the consolidation reaches p0 = 2 at every target with every stage an
+  equilibrium, the same 276 contacts at p0 as the shipped consolidation, and strains
+  within 5e-4 of its largest (measured 2.3e-4: a different load path, whose first step
+  unloads the packing further; 0.002 … 0.006 lie on one monotone trend up to 3.7e-4).
 """
 
+import math
 from dataclasses import replace
 from types import SimpleNamespace
 
@@ -186,3 +195,26 @@ def test_relax_departs_from_an_unstable_rest_point_to_either_side():
         assert res.converged, res.reason
         assert_allclose(res.z[0], root, rtol=0, atol=1e-11)
         assert 3.0 * res.z[0] ** 2 - 1.0 > 0  # stable
+
+
+def test_an_unloading_consolidation_comes_to_rest():
+    def consolidated(*overrides):
+        scene = load_scene(
+            ROOT / "reference_runs" / "scenes" / "random141.toml",
+            ["loading.max_stages=1", *overrides],
+        )
+        stages, _, meta = simulate(scene, progress=False)
+        assert len(stages), meta["end_detail"]
+        return stages[stages["phase"] == "isotropic"], meta
+
+    fine, meta = consolidated("loading.iso_increment=0.0035")
+    shipped, _ = consolidated()
+    assert len(fine) == math.ceil(2.0 / 0.0035) and meta["end_reason"] == "max_stages"
+    assert fine["relaxed"].iloc[0] == 1 and (fine["residual"] <= 1e-10).all()
+    for axis in "xyz":
+        assert_allclose(fine[f"s{axis}"], fine[f"target_s{axis}"], rtol=0, atol=1e-9 * 2.0)
+    end, ref = fine.iloc[-1], shipped.iloc[-1]
+    assert end["n_contacts"] == ref["n_contacts"] == 276
+    strains = ["ex", "ey", "ez"]
+    scale = np.abs(ref[strains].to_numpy(float)).max()
+    assert np.abs(end[strains].to_numpy(float) - ref[strains].to_numpy(float)).max() < 5e-4 * scale

@@ -67,6 +67,8 @@ class NewtonSettings:
     # steps (fcc14 μσ = −1, the FCC block), while the loose starts waited at most 49 steps
     # for a new least residual (iso_increment = 0.004, while the packing buckles)
     relax_stall: int = 80
+    # the largest factor by which the pseudo-time step grows per step (RELAX_STEP_RANGE)
+    relax_growth: float = 2.0
 
 
 @dataclass
@@ -269,9 +271,18 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
 
 
 # The pseudo-time step's factor per step (switched evolution relaxation: the step grows as
-# the residual falls and shrinks as it rises, by the residuals' ratio clipped to this range)
+# the residual falls and shrinks as it rises, by the residuals' ratio clipped to this range;
+# NewtonSettings.relax_growth replaces its upper end)
 RELAX_STEP_RANGE = (0.5, 2.0)
 RELAX_STEP_MAX = 1e14  # M/δ below round-off of J: a Newton step
+# A slower relaxation schedule, for a consolidation stage whose relaxation with the default
+# one found no rest (gem.solver.path.reach). random141 loaded first far below the pressure it
+# was generated at unloads toward jamming: ~100 of its 266 contacts open in the first
+# pseudo-time steps, and with the step allowed to double per step the contacts left chatter
+# between statuses at a residual of 1e-2 (iso_increment 0.003-0.005, kn = 20000: no rest in
+# 200 steps, nor in 1000). Growing by at most 1.25 per step all of those come to rest, in
+# 64-809 steps (measured: iso_increment 0.0025-0.005, kn = 3000-50000)
+PATIENT_RELAX = {"relax_growth": 1.25, "relax_iterations": 1000, "relax_stall": 400}
 # Departure from an unstable rest point (relax's ``depart``): δ·λ per step, and the rise of
 # the residual over its start that shows the motion has left the rest point
 DEPART_STEP = 0.5
@@ -297,12 +308,12 @@ def relax(
     (M/δ + J) Δz = −F, every step taken, since the residual rises while a mechanism moves;
     δ starts at 1 (for M the size of the Jacobian's diagonal, about half a Newton step) and
     is multiplied after every step by the residuals' ratio r_old / r_new clipped to
-    RELAX_STEP_RANGE, so once the motion settles the steps become Newton's and converge
-    quadratically. M is the problem's ``damping`` of the Jacobian's diagonal at the start
-    (its own choice of drag); the result's equilibrium is judged on the unchanged residual
-    and tolerance. Gives up after ``relax_iterations`` steps, after
-    ``relax_stall`` steps without a new least residual, at the problem's stop_reason, or at
-    the deadline.
+    RELAX_STEP_RANGE (its upper end ``settings.relax_growth``), so once the motion settles
+    the steps become Newton's and converge quadratically. M is the problem's ``damping`` of
+    the Jacobian's diagonal at the start (its own choice of drag); the result's equilibrium
+    is judged on the unchanged residual and tolerance. Gives up after ``relax_iterations``
+    steps, after ``relax_stall`` steps without a new least residual, at the problem's
+    stop_reason, or at the deadline.
 
     ``depart``: z0 is a small disturbance of an unstable rest point along a mode that grows
     at this rate λ (M⁻¹J has the eigenvalue −λ there; in the units of δ). The motion has to move
@@ -366,5 +377,5 @@ def relax(
             if peak > DEPART_RISE * history[0] and state.norm < 0.5 * peak:
                 departing, since = False, it
             continue
-        lo, hi = RELAX_STEP_RANGE
+        lo, hi = RELAX_STEP_RANGE[0], settings.relax_growth
         delta = min(delta * min(max(r / max(state.norm, 1e-300), lo), hi), RELAX_STEP_MAX)

@@ -392,7 +392,7 @@ def start_contacts(model: Model, eq: Equilibrium, pairs: np.ndarray):
 
 
 def solve_to(
-    model, settings, ws, eq, target: StageTarget, relax: bool = False, depart=None
+    model, settings, ws, eq, target: StageTarget, relax: bool = False, depart=None, patient=False
 ) -> StageResult:
     """solve_stage from ``eq`` to a :class:`StageTarget` (its stresses and strain control)."""
     return solve_stage(
@@ -405,6 +405,7 @@ def solve_to(
         target_strain=target.strain,
         relax=relax,
         depart=depart,
+        patient=patient,
     )
 
 
@@ -460,6 +461,16 @@ def reach(
     if res.converged or settings.snap_through != "relax" or res.reason == "wall-clock limit":
         return res, pieces
     relaxed = solve_to(model, settings, ws, eq, target, relax=True)
+    consolidating = target.phase == "isotropic"
+    if not relaxed.converged and relaxed.reason != "wall-clock limit" and consolidating:
+        # under isotropic load there is no strength to have reached: a consolidation stage
+        # without rest is the relaxation's failure, so once more with the slower schedule
+        # (newton.PATIENT_RELAX: contacts chattering between statuses in an unloading packing)
+        slower = solve_to(model, settings, ws, eq, target, relax=True, patient=True)
+        slower.iterations += relaxed.iterations
+        if not slower.converged and slower.reason != "wall-clock limit":
+            slower.reason = f"{relaxed.reason}; with the slower schedule, {slower.reason}"
+        relaxed = slower
     if not relaxed.converged and relaxed.reason == "wall-clock limit":
         relaxed.iterations += res.iterations
         return relaxed, pieces

@@ -572,7 +572,7 @@ class StageProblem:
         out = residual.trial_state(z, *self._trial_args())
         mass = np.asarray(self.damping(self.jacobian(z, self._state(z, out)).diagonal()), float)
         delta = 1.0 if depart is None else newton.DEPART_STEP / depart
-        lo, hi = newton.RELAX_STEP_RANGE
+        lo, hi = newton.RELAX_STEP_RANGE[0], settings.relax_growth
         (code, z, out, it, history, since, lu, piv1, have, *counts) = dense_newton.relax(
             z,
             out,
@@ -806,10 +806,12 @@ def solve_stage(
     target_strain: np.ndarray | None = None,
     relax: bool = False,
     depart: tuple[float, np.ndarray] | None = None,
+    patient: bool = False,
 ) -> StageResult:
     """Newton–Raphson from ``eq`` to the equilibrium with normal stresses ``target``;
     ``relax``: relaxation (newton.relax) from ``eq`` instead, an equilibrium that need not
-    continue the last one (so the snap-through test below does not apply); ``depart``
+    continue the last one (so the snap-through test below does not apply), with the slower
+    schedule newton.PATIENT_RELAX if ``patient``; ``depart``
     (with ``relax``): ``eq`` is an unstable rest point at ``target`` and (rate, mode) its
     fastest-growing mode (gem.solver.stability): the relaxation starts from ``eq`` disturbed
     by DISTURBANCE·r_min along the mode, so the motion leaves it as damped motion would.
@@ -827,6 +829,8 @@ def solve_stage(
         reuse_factor=settings.reuse_factor,
         deadline=settings.deadline,
     )
+    if patient:
+        opts = replace(opts, **newton.PATIENT_RELAX)
     iterations = 0
     for _extension in range(MAX_CANDIDATE_EXTENSIONS + 1):
         prob = StageProblem(model, settings, ws, eq, pairs, target, strain_control, target_strain)
