@@ -45,8 +45,9 @@ verify: setup
 reference: setup
 	$(PY) -m gem.studies.verify --profile $(PROFILE) --update-reference
 
+# BENCH_ARGS=--generate also makes the 10⁵-sphere random packing first (about 42 min, cached)
 bench: setup
-	$(PY) -m gem.studies.bench
+	$(PY) -m gem.studies.bench $(BENCH_ARGS)
 
 tradeoff: setup
 	$(PY) -m gem.studies.tradeoff
