@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 from pathlib import Path
 
@@ -123,7 +122,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from gem.core.rundir import probe_writable
+    from gem.core.rundir import made_directory, probe_writable
     from gem.engines import adapter
 
     scene = _scene(args)
@@ -131,18 +130,8 @@ def cmd_export(args) -> int:
         raise BadInput("export is for the DEM engines", key="--engine", value="gem")
     out = Path(args.output)
     probe_writable(out)
-    first_new = None  # the outermost directory the export makes, removed if it fails
-    for d in [out, *out.absolute().parents]:
-        if d.exists():
-            break
-        first_new = d
-    try:
-        out.mkdir(parents=True, exist_ok=True)
+    with made_directory(out):  # removed again if the export fails
         script = adapter(args.engine).export(scene, out)
-    except BaseException:
-        if first_new is not None:
-            shutil.rmtree(first_new, ignore_errors=True)
-        raise
     print(f"wrote {script}")
     return 0
 

@@ -491,3 +491,21 @@ def test_bench_with_an_unknown_case_ends_before_any_run(capsys):
     assert stop.value.code == 2
     last = capsys.readouterr().err.splitlines()[-1]
     assert "'nosuch'" in last and "random141" in last, last
+
+
+@pytest.mark.parametrize("command", ["sweep", "tradeoff"])
+def test_an_unreachable_scheduler_leaves_no_output_directory(
+    cage, tmp_path, monkeypatch, capsys, command
+):
+    """A scheduler address nobody listens on: the command ends with one line and exit 1 once
+    the connection times out, and the output directory it was to make (with its missing
+    parent) is not left behind, empty."""
+    monkeypatch.setattr(sweep, "CONNECT_TIMEOUT", "2s")
+    out = tmp_path / "new" / "out"
+    args = [command, str(cage), "-o", str(out), "--engines", "gem"]
+    args += ["--scheduler", f"tcp://127.0.0.1:{free_port()}"]
+    if command == "sweep":
+        args += ["--grid", GRID[0]]
+    assert main(args) == 1
+    assert "Traceback" not in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()

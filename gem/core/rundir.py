@@ -15,6 +15,7 @@ garbage numbers).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -387,6 +388,29 @@ def probe_writable(path, *, directory: bool = True) -> None:
             os.rmdir(tempfile.mkdtemp(prefix=".gemwb-probe-", dir=where))
         except OSError as exc:
             raise BadInput(f"cannot be written: {exc.strerror} in {where}", file=path) from None
+
+
+@contextlib.contextmanager
+def made_directory(path, *, keep_files: bool = False):
+    """Make the directory ``path`` (and its missing parents) for the body to write into; if
+    the body fails, remove what was made, so that a failed command leaves nothing
+    half-written — unless ``keep_files`` and a file was written there already (a sweep's
+    cache of finished points, which a rerun picks up). A directory that existed is left."""
+    path = Path(path)
+    first_new = None  # the outermost directory made here
+    for d in [path, *path.absolute().parents]:
+        if d.exists():
+            break
+        first_new = d
+    path.mkdir(parents=True, exist_ok=True)
+    try:
+        yield path
+    except BaseException:
+        if first_new is not None:
+            wrote = keep_files and any(p.is_file() for p in first_new.rglob("*"))
+            if not wrote:
+                shutil.rmtree(first_new, ignore_errors=True)
+        raise
 
 
 def write_run(out_dir, stages, contacts, meta: dict, files: dict | None = None) -> Path:

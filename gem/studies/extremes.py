@@ -92,6 +92,14 @@ ROWS = [
         scene="random141.toml",
     ),
     Row(
+        "unloading start",
+        "random141 consolidated in steps of 0.0035, a sixth of the shipped: its first target is "
+        "far below the pressure it was generated at, so the packing unloads toward jamming "
+        "(about 100 of 266 contacts open) before it is loaded to p0",
+        ("loading.iso_increment=0.0035",),
+        scene="random141.toml",
+    ),
+    Row(
         "rotations, frictionless",
         "GEM keeps rotational DOFs although friction is 0 (gem.rotations = always)",
         ("contact.friction_deg=0.0", "gem.rotations=always"),

@@ -369,6 +369,9 @@ def run_point(point: Point, cache_dir: str | None = None, inspect=None) -> dict:
     return rec
 
 
+CONNECT_TIMEOUT = "30s"  # a scheduler given by address that does not answer in this time
+
+
 @contextlib.contextmanager
 def client_for(workers: int | None = None, scheduler: str | None = None):
     """A ``distributed.Client``: on ``scheduler`` (or ``$GEMWB_SCHEDULER``) when given,
@@ -377,7 +380,7 @@ def client_for(workers: int | None = None, scheduler: str | None = None):
 
     address = scheduler or os.environ.get(SCHEDULER_ENV) or None
     if address:
-        client = Client(address, timeout="30s")
+        client = Client(address, timeout=CONNECT_TIMEOUT)
         try:
             yield client
         finally:
@@ -667,15 +670,16 @@ def sweep_grid(
         grid = parse_grid(
             [f"{k}={','.join(_fmt(v) for v in vs)}" for k, vs in grid.items()], scene_file
         )
-    from gem.core.rundir import probe_writable
+    from gem.core.rundir import made_directory, probe_writable
 
     out = Path(out_dir)
     points, rows = grid_points(scene_file, grid, list(engines), out, overrides)
     probe_writable(out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = run_points(
-        points, workers=workers, scheduler=scheduler, cache_dir=out / "cache", progress=progress
-    )
+    # (removed again if no point finished: an unreachable scheduler leaves nothing)
+    with made_directory(out, keep_files=True):
+        results = run_points(
+            points, workers=workers, scheduler=scheduler, cache_dir=out / "cache", progress=progress
+        )
     df = summary_table(rows, results)
     df.to_csv(out / "summary.csv", index=False, na_rep="", float_format="%.10g")
     plot_summary(df, grid, out / "summary.png")

@@ -419,7 +419,7 @@ SCENE_SET = [
 
 def main(argv=None) -> int:
     from gem.report.markdown import md_table
-    from gem.core.rundir import probe_writable
+    from gem.core.rundir import made_directory, probe_writable
     from gem.core.scene import load_scene
     from gem.studies.sweep import check_workers, client_for, failures, parse_engines
 
@@ -448,10 +448,10 @@ def main(argv=None) -> int:
     scenes = [load_scene(path, list(base)) for _, path, base in cases]
     out = Path(args.output)
     probe_writable(out)
-    out.mkdir(parents=True, exist_ok=True)
     cache = out / "cache"
     tables, cheap, notes_all, versions = [], [], [], {}
-    with client_for(args.workers, args.scheduler) as client:
+    # (removed again if no cell finished: an unreachable scheduler leaves nothing)
+    with made_directory(out, keep_files=True), client_for(args.workers, args.scheduler) as client:
         for (name, path, base), scene in zip(cases, scenes):
             todo = [
                 reference_setting(scene),
