@@ -276,8 +276,8 @@ def solve(problem, z0: np.ndarray, settings: NewtonSettings, linear) -> NewtonRe
 RELAX_STEP_RANGE = (0.5, 2.0)
 RELAX_STEP_MAX = 1e14  # M/δ below round-off of J: a Newton step
 # A slower relaxation schedule, for a consolidation stage whose relaxation with the default
-# one found no rest (gem.solver.path.reach). random141 loaded first far below the pressure it
-# was generated at unloads toward jamming: ~100 of its 266 contacts open in the first
+# one found no rest (gem.solver.path.reach). random141 loaded first well below the 0.008 its
+# overlaps carry as given unloads toward jamming: ~100 of its 266 contacts open in the first
 # pseudo-time steps, and with the step allowed to double per step the contacts left chatter
 # between statuses at a residual of 1e-2 (iso_increment 0.003-0.005, kn = 20000: no rest in
 # 200 steps, nor in 1000). Growing by at most 1.25 per step all of those come to rest, in

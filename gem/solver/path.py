@@ -234,16 +234,23 @@ def by_turn(
     if res.converged and not piece.converged:
         # the finer pieces found no equilibrium where the whole step did: typically
         # contacts sitting exactly at the Coulomb limit, which small steps flip between
-        # stick and slip (a kink of the path). Keep the whole step: an exact equilibrium at
-        # the target, integrated more coarsely than the tolerance asks (``coarse``)
-        res.iterations, res.coarse = spent, 1
-        if not np.array_equal(ws.frozen, frozen):
-            ws.set_frozen(frozen)  # the spheres held when the whole step converged
-        return res, pieces
+        # stick and slip (a kink of the path). Keep the whole step
+        return kept_whole(ws, res, spent, frozen), pieces
     if piece.converged:
         piece.coarse, piece.events = coarse, located
     piece.iterations = spent
     return piece, pieces
+
+
+def kept_whole(ws: Workspace, res: StageResult, spent: int, frozen) -> StageResult:
+    """The converged one-step solve ``res`` of a step whose pieces found no equilibrium,
+    kept: an exact equilibrium at the target, integrated more coarsely than asked (counted
+    in ``coarse``), with the spheres held when it converged (``frozen``) held again and
+    the iterations of the pieces (``spent`` in all) counted."""
+    res.iterations, res.coarse = spent, 1
+    if not np.array_equal(ws.frozen, frozen):
+        ws.set_frozen(frozen)
+    return res
 
 
 EVENT_TOLERANCE = 1e-3  # an event is located to this fraction of its step
@@ -293,10 +300,7 @@ def by_events(
         whole = solve_detaching(model, settings, ws, here, target)
         spent += whole.iterations
         if not whole.converged:
-            res.iterations, res.coarse = spent, 1
-            if not np.array_equal(ws.frozen, frozen):
-                ws.set_frozen(frozen)
-            return res, pieces + 1
+            return kept_whole(ws, res, spent, frozen), pieces + 1
     piece.iterations, piece.coarse, piece.events = spent, coarse, located
     return piece, pieces
 

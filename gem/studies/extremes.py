@@ -94,7 +94,7 @@ ROWS = [
     Row(
         "unloading start",
         "random141 consolidated in steps of 0.0035, a sixth of the shipped: its first target is "
-        "far below the pressure it was generated at, so the packing unloads toward jamming "
+        "below the 0.008 its overlaps carry as given, so the packing unloads toward jamming "
         "(about 100 of 266 contacts open) before it is loaded to p0",
         ("loading.iso_increment=0.0035",),
         scene="random141.toml",
